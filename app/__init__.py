@@ -1,0 +1,1 @@
+"""The human-baseline study platform (FastAPI + Jinja2) and the `airloc` command."""

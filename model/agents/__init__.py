@@ -1,0 +1,1 @@
+"""Agents behind one interface: start a game, give action probabilities for a state, commit a move."""

@@ -1,0 +1,1 @@
+"""Imagery in, prepared datasets out: importers, search areas, splits, game lists, synth data."""

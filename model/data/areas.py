@@ -1,0 +1,87 @@
+"""Cutting source images into search areas, filtering no-data, and the resize/crop to 256 px.
+
+An area is a square of `world_px` source pixels. It is converted to float in [0, 1] and
+resized (bilinear, antialiased, on the float tensor) to `area_px + 2 * border` and centre-
+cropped to `area_px`, so that no patch of the grid touches a resize border. Converting before
+resizing is what the original AiRLoc pipeline does; the float32 result is kept as it is so that
+networks trained elsewhere see bit-identical inputs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from model.env.grid import Grid
+
+
+@dataclass(frozen=True)
+class AreaParams:
+    world_px: int = 500          # side of a search area in source pixels
+    area_px: int = 256           # side of the prepared area
+    border: int = 2              # trimmed on each side after resizing (260 -> 256)
+    max_nodata_per_patch: float = 0.5   # drop an area if any grid patch is more no-data than this
+
+    @property
+    def resize_px(self) -> int:
+        return self.area_px + 2 * self.border
+
+
+def area_boxes(width: int, height: int, world_px: int) -> list[tuple[int, int, int, int]]:
+    """Non-overlapping (x, y, w, h) boxes tiling an image from its top-left corner, row-major.
+
+    The right and bottom remainders narrower than an area are left out.
+    """
+    return [(x, y, world_px, world_px)
+            for y in range(0, height - world_px + 1, world_px)
+            for x in range(0, width - world_px + 1, world_px)]
+
+
+def to_area(crop_hwc_uint8: np.ndarray, p: AreaParams) -> np.ndarray:
+    """uint8 HxWx3 crop -> float32 3 x area_px x area_px in [0, 1]."""
+    t = torch.from_numpy(np.ascontiguousarray(crop_hwc_uint8)).permute(2, 0, 1).float().div(255)
+    r = F.interpolate(t[None], size=(p.resize_px, p.resize_px), mode="bilinear",
+                      align_corners=False, antialias=True)[0]
+    b = p.border
+    return r[:, b:b + p.area_px, b:b + p.area_px].contiguous().numpy()
+
+
+def to_area_mask(mask_hw_uint8: np.ndarray, p: AreaParams) -> np.ndarray:
+    """uint8 HxW class ids -> uint8 area_px x area_px (nearest neighbour, same crop)."""
+    t = torch.from_numpy(np.ascontiguousarray(mask_hw_uint8))[None, None].float()
+    r = F.interpolate(t, size=(p.resize_px, p.resize_px), mode="nearest")[0, 0]
+    b = p.border
+    return r[b:b + p.area_px, b:b + p.area_px].to(torch.uint8).contiguous().numpy()
+
+
+def nodata_map(crop_hwc_uint8: np.ndarray) -> np.ndarray:
+    """Pixels that are padding rather than scenery: exactly white or exactly black in all bands.
+
+    Padding in the Massachusetts tiles is exact (255, 255, 255); saturated roofs in JPEG imagery
+    are near-white but rarely exact over large regions, and the per-patch rule below only drops
+    an area when a whole patch is mostly such pixels.
+    """
+    return (crop_hwc_uint8 == 255).all(-1) | (crop_hwc_uint8 == 0).all(-1)
+
+
+def worst_patch_nodata(crop_hwc_uint8: np.ndarray, grid: Grid, p: AreaParams) -> float:
+    """The largest no-data fraction over the grid's patches, measured in source pixels."""
+    nd = nodata_map(crop_hwc_uint8).astype(np.float32)
+    scale = crop_hwc_uint8.shape[0] / p.resize_px   # source px per resized px
+    worst = 0.0
+    for cell in grid.cells():
+        top, left, h, w = grid.box(cell)
+        y0 = int(round((top + p.border) * scale))
+        x0 = int(round((left + p.border) * scale))
+        y1 = int(round((top + p.border + h) * scale))
+        x1 = int(round((left + p.border + w) * scale))
+        worst = max(worst, float(nd[y0:y1, x0:x1].mean()))
+    return worst
+
+
+def sha256_array(a: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()

@@ -1,0 +1,110 @@
+"""`airloc data ...`: import real imagery, generate the embedded default, describe a dataset."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from model.paths import datasets_dir, resolve_dataset
+
+
+def _import_options(a: argparse.Namespace):
+    from model.data.prepare import ImportOptions
+
+    return ImportOptions(world=a.area_size, units=a.units, area_px=a.area_px, border=a.border,
+                         max_nodata_per_patch=a.max_nodata, seed=a.seed,
+                         fractions=tuple(a.fractions), single_split=a.split,
+                         grid_rows=a.grid, grid_cols=a.grid, patch=a.patch, gap=a.gap)
+
+
+def cmd_import(a: argparse.Namespace) -> int:
+    from model.data import importers
+    from model.data.prepare import build_dataset
+
+    src = Path(a.path)
+    if a.kind == "dubai":
+        sources, info = importers.dubai(src)
+    elif a.kind == "massachusetts":
+        sources, info = importers.massachusetts(src)
+    else:
+        sources, info = importers.folder(src, Path(a.masks) if a.masks else None, a.metres_per_px,
+                                         a.licence, a.credit)
+    name = a.name or a.kind
+    out = Path(a.out) if a.out else datasets_dir() / name
+    build_dataset(out, name, sources, info, _import_options(a), overwrite=a.overwrite, progress=not a.quiet)
+    print_info(out)
+    return 0
+
+
+def print_info(path: Path, as_json: bool = False) -> None:
+    from model.data.dataset import SPLITS, PreparedDataset
+
+    ds = PreparedDataset.open(path)
+    m = ds.manifest
+    per = {}
+    for s in SPLITS:
+        games = ds.listed_games(s)
+        per[s] = {"areas": m["counts"][s]["areas"], "sources": m["counts"][s]["sources"], "games": len(games),
+                  "by_difficulty": {d: sum(g.difficulty == d for g in games) for d in range(1, ds.grid.max_distance + 1)}}
+    if as_json:
+        print(json.dumps({"name": ds.name, "path": str(path), "hash": ds.hash, "splits": per,
+                          "filter": m["filter"], "grid": m["grid"]}, indent=1))
+        return
+    g = m["grid"]
+    print(f"dataset {ds.name!r} at {path}")
+    print(f"  source: {m['source']['kind']} ({m['source']['root']}); licence: {m['source']['licence']}")
+    print(f"  hash {ds.hash[:16]}  grid {g['rows']}x{g['cols']} of {g['patch']} px, gap {g['gap']}, area {g['area_px']} px")
+    f = m["filter"]
+    print(f"  areas: {f['kept']} kept of {f['considered']} ({f['dropped']} dropped: {f['rule']})")
+    print(f"  masks: {', '.join(m['classes']) if m['has_masks'] else 'none'}")
+    ds_ = list(range(1, ds.grid.max_distance + 1))
+    print(f"  {'split':<6} {'sources':>7} {'areas':>6} {'games':>6}  " + " ".join(f"d={d:<3}" for d in ds_))
+    for s in SPLITS:
+        p = per[s]
+        print(f"  {s:<6} {p['sources']:>7} {p['areas']:>6} {p['games']:>6}  "
+              + " ".join(f"{p['by_difficulty'][d]:<5}" for d in ds_))
+
+
+def cmd_info(a: argparse.Namespace) -> int:
+    print_info(resolve_dataset(a.dataset), a.json)
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("data", help="import imagery, generate the embedded default, describe datasets")
+    dsub = p.add_subparsers(dest="data_cmd", required=True)
+
+    imp = dsub.add_parser("import", help="turn source imagery into a prepared dataset")
+    imp.add_argument("kind", choices=["dubai", "massachusetts", "folder"], help="source layout")
+    imp.add_argument("path", help="folder holding the source imagery")
+    imp.add_argument("--out", help="output folder (default: datasets/NAME)")
+    imp.add_argument("--name", help="dataset name (default: the layout's name)")
+    imp.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    imp.add_argument("--area-size", type=float, default=500.0, help="search area side (default 500)")
+    imp.add_argument("--units", choices=["px", "m"], default="px",
+                     help="units of --area-size: source pixels or metres (needs the resolution)")
+    imp.add_argument("--area-px", type=int, default=256, help="prepared area side in px (default 256)")
+    imp.add_argument("--border", type=int, default=2, help="px trimmed on each side after resizing (default 2)")
+    imp.add_argument("--max-nodata", type=float, default=0.5,
+                     help="drop an area if any grid patch has more no-data than this fraction (default 0.5)")
+    imp.add_argument("--seed", type=int, default=0, help="seed of the split and the game lists")
+    imp.add_argument("--fractions", type=float, nargs=3, default=[0.70, 0.15, 0.15],
+                     metavar=("TRAIN", "VAL", "TEST"), help="split by source image (default 0.70 0.15 0.15)")
+    imp.add_argument("--split", choices=["train", "val", "test"],
+                     help="put the whole import into one split (e.g. a held-out test set)")
+    imp.add_argument("--grid", type=int, default=5, help="grid size for the no-data rule and game lists")
+    imp.add_argument("--patch", type=int, default=48)
+    imp.add_argument("--gap", type=int, default=4)
+    imp.add_argument("--masks", help="folder: a folder of same-named binary building masks")
+    imp.add_argument("--metres-per-px", type=float, help="folder: ground resolution, if known")
+    imp.add_argument("--licence", default="unknown (user-supplied imagery)", help="folder: licence to record")
+    imp.add_argument("--credit", default="", help="folder: credit line to record")
+    imp.add_argument("--quiet", action="store_true", help="no progress bar")
+    imp.set_defaults(func=cmd_import)
+
+    info = dsub.add_parser("info", help="counts per split and difficulty")
+    info.add_argument("dataset", help="dataset folder or name under datasets/")
+    info.add_argument("--json", action="store_true")
+    info.set_defaults(func=cmd_info)

@@ -1,0 +1,1 @@
+"""Game rules (grid), the Gymnasium environment and the batched training environment."""

@@ -1,0 +1,98 @@
+"""The batched training environment: many games stepped at once on tensors.
+
+It follows the same rules as the Gymnasium environment (tested to give identical trajectories
+for identical actions). Patches are gathered from a bank of every area's on-grid patches plus
+one fill patch, so a step is index arithmetic; the pixels are only gathered when asked for.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from model.env.grid import ACTIONS, Grid
+from model.env.patches import BLACK
+from model.env.rewards import check_reward, reward
+
+
+def patch_bank(areas, grid: Grid, fill=BLACK) -> torch.Tensor:
+    """[N, n_cells + 1, C, P, P]: each area's patches in row-major cell order, then the fill."""
+    a = torch.as_tensor(np.asarray(areas), dtype=torch.float32)
+    N, C = a.shape[:2]
+    P = grid.patch
+    bank = torch.empty(N, grid.n_cells + 1, C, P, P)
+    for i, cell in enumerate(grid.cells()):
+        top, left, h, w = grid.box(cell)
+        bank[:, i] = a[:, :, top:top + h, left:left + w]
+    bank[:, -1] = torch.as_tensor(fill, dtype=torch.float32).reshape(-1, 1, 1)[:C]
+    return bank
+
+
+class BatchedEnv:
+    """Episodes b = 0..B-1 over areas `area[b]`; call reset() with the games, then step()."""
+
+    def __init__(self, bank: torch.Tensor, grid: Grid, max_moves: int = 10, reward: str = "simple",
+                 mask_bank: torch.Tensor | None = None):
+        self.bank, self.grid, self.max_moves = bank, grid, max_moves
+        self.mask_bank = mask_bank
+        self.reward_name = check_reward(reward)
+        self.moves = torch.tensor(ACTIONS, dtype=torch.long)
+
+    def reset(self, area: torch.Tensor, start: torch.Tensor, goal: torch.Tensor,
+              flip: torch.Tensor | None = None) -> None:
+        self.area = area.long()
+        self.pos = start.long().clone()
+        self.start = start.long().clone()
+        self.goal = goal.long().clone()
+        B = len(area)
+        self.flip = torch.zeros(B, dtype=torch.long) if flip is None else flip.long()
+        self.t = torch.zeros(B, dtype=torch.long)
+        self.done = torch.zeros(B, dtype=torch.bool)
+        self.success = torch.zeros(B, dtype=torch.bool)
+        self.difficulty = (self.start - self.goal).abs().max(1).values
+
+    def step(self, action: torch.Tensor):
+        """Apply one move to every unfinished game. Returns (reward, terminated, truncated, active):
+        `active` says which games moved; finished games stay as they are and get reward 0."""
+        active = ~self.done
+        delta = self.moves[action.long()] * active[:, None]
+        self.pos = self.pos + delta
+        self.t = self.t + active.long()
+        reached = active & (self.pos == self.goal).all(1)
+        out = active & ~reached & (self.t >= self.max_moves)
+        r = reward(self.reward_name, reached.float(), out.float(), self.difficulty.float()) * active.float()
+        self.success |= reached
+        self.done |= reached | out
+        return r, reached, out, active
+
+    # -- observations --------------------------------------------------------------------------
+    def cell_index(self, cell: torch.Tensor) -> torch.Tensor:
+        """Bank index of each (flipped-grid) cell: its unflipped row-major index, or the fill."""
+        g = self.grid
+        r, c = cell[:, 0], cell[:, 1]
+        inside = (r >= 0) & (r < g.rows) & (c >= 0) & (c < g.cols)
+        r = torch.where(self.flip & 2 > 0, g.rows - 1 - r, r)
+        c = torch.where(self.flip & 1 > 0, g.cols - 1 - c, c)
+        return torch.where(inside, r * g.cols + c, torch.full_like(r, g.n_cells))
+
+    def _gather(self, bank: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        p = bank[self.area, idx]
+        h = (self.flip & 1 > 0).view(-1, 1, 1, 1)
+        v = (self.flip & 2 > 0).view(-1, 1, 1, 1)
+        if h.any():
+            p = torch.where(h, p.flip(-1), p)
+        if v.any():
+            p = torch.where(v, p.flip(-2), p)
+        return p
+
+    def patches(self) -> torch.Tensor:
+        return self._gather(self.bank, self.cell_index(self.pos))
+
+    def goal_patches(self) -> torch.Tensor:
+        return self._gather(self.bank, self.cell_index(self.goal))
+
+    def mask_patches(self) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.mask_bank is None:
+            raise ValueError("this environment was built without building masks")
+        return (self._gather(self.mask_bank, self.cell_index(self.pos)),
+                self._gather(self.mask_bank, self.cell_index(self.goal)))

@@ -1,0 +1,112 @@
+"""The AiRLoc policy: pair embedding + 2-D position encoding -> LSTM -> linear -> softmax.
+
+Per move: the embedder sees (current patch, goal patch) and gives a hidden vector e and 8
+direction logits l; x = e + PE(position); the recurrent core reads x (and l, when
+`logits_in_input`); the head's 8 outputs (+ l, when `residual`) are the move logits.
+Every option of the thesis's ablations is a switch in `AgentConfig`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from model.nets.embedder import EmbedderConfig, PairEmbedder
+from model.nets.position import PositionConfig, encode
+from model.nets.unet import UNet, UNetConfig
+
+SEG_MODES = ("none", "gt", "unet")
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    embedder: EmbedderConfig = field(default_factory=EmbedderConfig)
+    position: PositionConfig = field(default_factory=PositionConfig)
+    hidden: int = 256
+    use_lstm: bool = True           # False: a feed-forward layer with no memory
+    use_position: bool = True
+    use_rgb: bool = True            # False: RGB input replaced by zeros
+    residual: bool = True           # add the embedder's own logits to the head output
+    logits_in_input: bool = True    # feed the embedder's logits to the recurrent core too
+    freeze_embedder: bool = True
+    seg: str = "none"               # "gt": ground-truth building mask as a 4th channel; "unet": predicted
+    unet: UNetConfig | None = None
+    norm_mean: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    norm_std: tuple[float, float, float] = (0.25, 0.25, 0.25)
+    # Environment settings the agent was trained with (the checkpoint carries them).
+    off_area_fill: tuple[float, ...] = (0.0, 0.0, 0.0)   # RGB in [0, 1] shown off the area
+    grid_rows: int = 5
+    grid_cols: int = 5
+    grid_gap: int = 4
+
+    def __post_init__(self):
+        if self.seg not in SEG_MODES:
+            raise ValueError(f"unknown segmentation mode {self.seg!r}: choose one of {', '.join(SEG_MODES)}")
+        want = 4 if self.seg != "none" else 3
+        if self.embedder.in_channels != want:
+            raise ValueError(f"seg={self.seg!r} needs an embedder with {want} input channels, "
+                             f"not {self.embedder.in_channels}")
+        if self.use_position and self.position.dim != self.embedder.latent:
+            raise ValueError(f"position encoding has {self.position.dim} dims but the embedding {self.embedder.latent}")
+
+
+class AirLocPolicy(nn.Module):
+    def __init__(self, cfg: AgentConfig = AgentConfig()):
+        super().__init__()
+        self.cfg = cfg
+        self.patch_emb = PairEmbedder(cfg.embedder)
+        n_in = cfg.embedder.latent + (cfg.embedder.n_out if cfg.logits_in_input else 0)
+        if cfg.use_lstm:
+            self.rnn = nn.LSTM(n_in, cfg.hidden, batch_first=True)
+        else:
+            self.ff = nn.Sequential(nn.Linear(n_in, cfg.hidden), nn.ReLU())
+        self.fc = nn.Linear(cfg.hidden, 8)
+        self.seg_net = UNet(cfg.unet or UNetConfig()) if cfg.seg == "unet" else None
+        self.register_buffer("mean", torch.tensor(cfg.norm_mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(cfg.norm_std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
+
+    # -- input ---------------------------------------------------------------------------------
+    def prepare(self, rgb: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """[B, 3, P, P] in [0, 1] (+ [B, 1, P, P] building mask) -> the embedder's input."""
+        x = (rgb - self.mean) / self.std
+        if self.cfg.seg == "unet":
+            mask = self.seg_net.predict_mask(x)
+        elif self.cfg.seg == "gt" and mask is None:
+            raise ValueError("this agent needs ground-truth building masks (seg='gt')")
+        if not self.cfg.use_rgb:
+            x = torch.zeros_like(x)
+        return torch.cat([x, mask], 1) if self.cfg.seg != "none" else x
+
+    def embed(self, cur, goal, cur_mask=None, goal_mask=None):
+        return self.patch_emb(self.prepare(cur, cur_mask), self.prepare(goal, goal_mask))
+
+    # -- one move ------------------------------------------------------------------------------
+    def core(self, e: torch.Tensor, l: torch.Tensor, position: torch.Tensor, state=None):
+        """From the embedding (e, l) at `position` to (move logits, head output, new state).
+
+        Takes [B, ...] for one step or [B, T, ...] for whole sequences (training)."""
+        seq = e.dim() == 3
+        if not seq:
+            e, l, position = e[:, None], l[:, None], position[:, None]
+        B, T = e.shape[:2]
+        x = e
+        if self.cfg.use_position:
+            x = x + encode(position.reshape(B * T, 2), self.cfg.position).view(B, T, -1)
+        if self.cfg.logits_in_input:
+            x = torch.cat([x, l], -1)
+        if self.cfg.use_lstm:
+            h, state = self.rnn(x, state)
+        else:
+            h = self.ff(x)
+        head = self.fc(h)
+        logits = head + l if self.cfg.residual else head
+        if not seq:
+            logits, head = logits[:, 0], head[:, 0]
+        return logits, head, state
+
+    def step(self, cur, goal, position, state=None, cur_mask=None, goal_mask=None):
+        e, l = self.embed(cur, goal, cur_mask, goal_mask)
+        logits, head, state = self.core(e, l, position, state)
+        return logits, state, {"embedder_logits": l, "head": head}

@@ -1,0 +1,54 @@
+"""Sinusoidal 2-D position encoding: half of the dimensions for the row, half for the column.
+
+For an axis index p and k = 0 .. dim/4 - 1: value 2k is sin(p * w_k) and 2k+1 is cos(p * w_k),
+with w_k = exp(-2 * rate * k). The product's default computes it directly on the cell index, so
+off-grid positions (negative or past the edge) get their own codes. The original release
+instead looks up a fixed table (29 rows) with index trunc(pixel offset / patch size) and
+Python-style wrap-around for negative indices; both are options here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class PositionConfig:
+    dim: int = 256            # total: dim/2 for the row, dim/2 for the column
+    rate: float = 0.01        # even column j of a half uses frequency exp(-rate * j)
+    index: str = "cell"       # "cell": p = row (col); "pixel_over_patch": p = trunc(row*stride / patch)
+    table_rows: int | None = None   # None: compute directly; N: look up an N-row table, negatives wrap
+    stride: int = 52
+    patch: int = 48
+
+
+def axis_index(p: torch.Tensor, cfg: PositionConfig) -> torch.Tensor:
+    if cfg.index == "cell":
+        idx = p.long()
+    elif cfg.index == "pixel_over_patch":
+        idx = torch.div(p.long() * cfg.stride, cfg.patch, rounding_mode="trunc")
+    else:
+        raise ValueError(f"unknown position index mode {cfg.index!r}")
+    if cfg.table_rows is not None:
+        if ((idx < -cfg.table_rows) | (idx >= cfg.table_rows)).any():
+            raise ValueError(f"position index outside the {cfg.table_rows}-row table")
+        idx = torch.remainder(idx, cfg.table_rows)   # -1 -> last row, as Python indexing does
+    return idx
+
+
+def encode_axis(idx: torch.Tensor, half: int, rate: float) -> torch.Tensor:
+    freq = torch.exp(torch.arange(0, half, 2, dtype=torch.float32) * -rate)
+    ang = idx.float()[:, None] * freq[None]
+    out = torch.empty(len(idx), half)
+    out[:, 0::2] = torch.sin(ang)
+    out[:, 1::2] = torch.cos(ang)
+    return out
+
+
+def encode(position: torch.Tensor, cfg: PositionConfig = PositionConfig()) -> torch.Tensor:
+    """[B, 2] (row, col) -> [B, dim]."""
+    half = cfg.dim // 2
+    return torch.cat([encode_axis(axis_index(position[:, 0], cfg), half, cfg.rate),
+                      encode_axis(axis_index(position[:, 1], cfg), half, cfg.rate)], 1)
