@@ -1,0 +1,151 @@
+"""`airloc eval` (agents on the fixed game lists) and `airloc inspect` (what the work's figures show)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from model.paths import resolve_dataset, runs_dir
+
+
+def _threads(n: int) -> None:
+    import torch
+
+    torch.set_num_threads(n)   # timings per action are for this many cores (1 by default)
+
+
+def cmd_eval(a: argparse.Namespace) -> int:
+    if a.list:
+        from model.agents.registry import committed_checkpoints, offered_specs
+
+        for e in committed_checkpoints():
+            print(f"{e.path}: {e.kind} checkpoint" + (f" (dataset {e.dataset})" if e.dataset else ""))
+        print("agent specs on offer:")
+        for s in offered_specs():
+            print(f"  {s}")
+        return 0
+    if not a.dataset or not a.agents:
+        raise ValueError("give a DATASET and --agents SPEC [SPEC ...] (or --list to see the agents on offer)")
+    from model.data.dataset import PreparedDataset
+    from model.eval.evaluate import EvalOptions, evaluate
+    from model.eval.tables import markdown_report
+
+    _threads(a.threads)
+    ds = PreparedDataset.open(resolve_dataset(a.dataset))
+    out = Path(a.out) if a.out else runs_dir() / "eval" / f"{ds.name}-{a.split}"
+    opts = EvalOptions(split=a.split, max_moves=tuple(a.T), stochastic=a.stochastic, seeds=a.seeds,
+                       overwrite=a.overwrite, progress=not a.quiet)
+    report = evaluate(ds, a.agents, out, opts)
+    if a.json:
+        print(json.dumps(report, indent=1))
+    else:
+        print(markdown_report(report))
+        print(f"written to {out} (eval.json, results.md, trajectories/)", file=sys.stderr)
+    return 0
+
+
+def cmd_paths(a: argparse.Namespace) -> int:
+    from model.eval.inspect import load_eval_games, pick_games
+    from model.eval.plots import paths_figure
+
+    ds, by_agent = load_eval_games(Path(a.eval_dir), a.T, a.agents, a.dataset)
+    keys = pick_games(by_agent, a.games, a.difficulty, a.key, a.seed)
+    out = Path(a.out) if a.out else Path(a.eval_dir) / f"paths-T{a.T}.png"
+    paths_figure(ds, keys, by_agent, out, cols=a.cols)
+    print(f"{len(keys)} games, {len(by_agent)} agents -> {out}")
+    return 0
+
+
+def cmd_first_step(a: argparse.Namespace) -> int:
+    from model.agents.registry import build
+    from model.data.dataset import PreparedDataset
+    from model.eval.inspect import first_step_probs
+    from model.eval.plots import first_step_figure
+
+    _threads(a.threads)
+    ds = PreparedDataset.open(resolve_dataset(a.dataset))
+    agent = build(a.agent)
+    start = tuple(a.start)
+    probs = first_step_probs(agent, ds, a.split, start, progress=not a.quiet)
+    out = Path(a.out) if a.out else runs_dir() / "inspect" / f"first-step-{agent.name}-{ds.name}-{a.split}.png"
+    first_step_figure(probs, ds.grid, start, out, title=f"{agent.name}: first move from {start}, "
+                                                         f"{ds.name} {a.split} ({probs.n_areas} areas)")
+    if a.json:
+        out.with_suffix(".json").write_text(json.dumps(probs.to_dict(), indent=1) + "\n")
+    print(f"-> {out}")
+    return 0
+
+
+def cmd_difficulty(a: argparse.Namespace) -> int:
+    from model.eval.plots import difficulty_figure
+
+    report = json.loads((Path(a.eval_dir) / "eval.json").read_text()) if (Path(a.eval_dir) / "eval.json").exists() \
+        else None
+    if report is None:
+        raise FileNotFoundError(f"{a.eval_dir}/eval.json not found: run `airloc eval ... --out {a.eval_dir}` first")
+    out = Path(a.out) if a.out else Path(a.eval_dir) / f"success-by-difficulty-T{a.T}.png"
+    difficulty_figure(report, a.T, out, agents=a.agents, play=a.play)
+    print(f"-> {out}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="run agents on a dataset's fixed game lists; tables, JSON, trajectories",
+                       description="Run agents on the fixed evaluation games of a prepared dataset split. "
+                                   "Agent specs: privileged-random, local:EMBEDDER, privileged-local:EMBEDDER, "
+                                   "airloc:AGENT, privileged-airloc:AGENT, global:GLOBAL, or a checkpoint path; "
+                                   "add =NAME to name one. Runs already in --out are skipped.")
+    p.add_argument("dataset", nargs="?", help="prepared dataset (name under datasets/ or path)")
+    p.add_argument("--split", default="test", help="which split's fixed games (default test)")
+    p.add_argument("--agents", nargs="+", metavar="SPEC", help="agents to evaluate")
+    p.add_argument("--T", type=int, nargs="+", default=[10], help="move budgets T (default 10)")
+    p.add_argument("--stochastic", action="store_true",
+                   help="sample moves from each policy (seeded) instead of taking the argmax")
+    p.add_argument("--seeds", type=int, default=5,
+                   help="seeds per sampled agent (Privileged Random is always sampled; default 5)")
+    p.add_argument("--out", help="output folder (default runs/eval/<dataset>-<split>)")
+    p.add_argument("--overwrite", action="store_true", help="redo runs already in --out")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: timings are per core)")
+    p.add_argument("--list", action="store_true", help="list committed checkpoints and agent specs, then exit")
+    p.add_argument("--json", action="store_true", help="print eval.json instead of the Markdown table")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("inspect", help="draw trajectories, first-step probabilities, success per difficulty")
+    isub = p.add_subparsers(dest="inspect_cmd", required=True)
+
+    q = isub.add_parser("paths", help="agents' paths over the area, a grid of games, from an eval folder")
+    q.add_argument("eval_dir", help="output folder of `airloc eval`")
+    q.add_argument("--T", type=int, default=10)
+    q.add_argument("--agents", nargs="+", metavar="NAME", help="agent names to draw (default: all)")
+    q.add_argument("--games", type=int, default=8, help="how many games (default 8, one difficulty after another)")
+    q.add_argument("--difficulty", type=int, nargs="+", help="only games at these Chebyshev distances")
+    q.add_argument("--key", nargs="+", help="exact game keys to draw (as in the trajectories)")
+    q.add_argument("--seed", type=int, default=0, help="which games are picked (default 0)")
+    q.add_argument("--cols", type=int, default=4, help="games per row")
+    q.add_argument("--dataset", help="the dataset, if it moved since the evaluation")
+    q.add_argument("--out", help="PNG path (default <eval_dir>/paths-T<T>.png)")
+    q.set_defaults(func=cmd_paths)
+
+    q = isub.add_parser("first-step", help="first-move probabilities from a fixed start versus the goal's position")
+    q.add_argument("dataset", help="prepared dataset (name or path)")
+    q.add_argument("--agent", required=True, metavar="SPEC", help="a walking agent spec (see `airloc eval --list`)")
+    q.add_argument("--split", default="test")
+    q.add_argument("--start", type=int, nargs=2, default=[0, 0], metavar=("ROW", "COL"),
+                   help="start cell (default the top-left corner 0 0)")
+    q.add_argument("--out", help="PNG path")
+    q.add_argument("--json", action="store_true", help="also write the probabilities beside the PNG")
+    q.add_argument("--threads", type=int, default=1)
+    q.add_argument("--quiet", action="store_true")
+    q.set_defaults(func=cmd_first_step)
+
+    q = isub.add_parser("difficulty", help="success per difficulty for every agent of an eval folder")
+    q.add_argument("eval_dir", help="output folder of `airloc eval`")
+    q.add_argument("--T", type=int, default=10)
+    q.add_argument("--agents", nargs="+", metavar="NAME", help="agent names to plot (default: all)")
+    q.add_argument("--play", choices=["deterministic", "stochastic", "any"], default="any",
+                   help="which play mode's rows (default any: both, labelled)")
+    q.add_argument("--out", help="PNG path (default <eval_dir>/success-by-difficulty-T<T>.png)")
+    q.set_defaults(func=cmd_difficulty)

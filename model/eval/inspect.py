@@ -1,0 +1,136 @@
+"""What the figures need: saved games picked for drawing, and first-move probabilities.
+
+The first-move probabilities are read off the one play loop (`play` with the first move
+forced), so they are exactly what the agent would see and say in a game.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from model.agents.base import Agent, GameContext
+from model.agents.play import play
+from model.data.dataset import DatasetError, PreparedDataset
+from model.env.grid import Cell, chebyshev
+from model.records import GameSpec, Trajectory
+
+# -- saved games ------------------------------------------------------------------------------
+
+def load_eval_games(eval_dir: Path, T: int, agents: list[str] | None = None, dataset: str | None = None):
+    """(dataset, {label: {game key: trajectory}}) for the runs at T in an eval folder. A sampled
+    agent is drawn from its first seed (label "name (seed k)")."""
+    from model.eval.evaluate import ARGMAX, EvalFolder
+    from model.paths import resolve_dataset
+
+    folder = EvalFolder(eval_dir)
+    cfg = folder.config
+    if not cfg:
+        raise FileNotFoundError(f"{eval_dir} is not an evaluation folder (no config.json): run `airloc eval` first")
+    ds = PreparedDataset.open(resolve_dataset(dataset) if dataset else cfg["dataset_path"])
+    if ds.hash != cfg["dataset_hash"]:
+        raise DatasetError(f"{ds.path} has hash {ds.hash[:12]}, but {eval_dir} evaluated {cfg['dataset_hash'][:12]}")
+    units = [u for u in folder.units() if u["T"] == T and (agents is None or u["agent"] in agents)]
+    if agents:
+        missing = sorted(set(agents) - {u["agent"] for u in units})
+        if missing:
+            raise ValueError(f"no runs at T={T} in {eval_dir} for {', '.join(missing)}")
+    chosen: dict[str, dict] = {}   # agent -> its argmax run, else its lowest seed
+    for u in sorted(units, key=lambda u: (u["mode"] != ARGMAX, len(u["mode"]), u["mode"])):
+        chosen.setdefault(u["agent"], u)
+    if not chosen:
+        raise ValueError(f"no runs at T={T} in {eval_dir}")
+    order = {n: i for i, n in enumerate(folder.agents)}
+    by_agent = {}
+    for name, u in sorted(chosen.items(), key=lambda kv: order.get(kv[0], len(order))):
+        label = name if u["mode"] == ARGMAX else f"{name} ({u['mode'].replace('seed', 'seed ')})"
+        by_agent[label] = {t.game.key: t for t in folder.trajectories(u)}
+    return ds, by_agent
+
+
+def pick_games(by_agent: dict[str, dict[str, Trajectory]], n: int, difficulties: list[int] | None = None,
+               keys: list[str] | None = None, seed: int = 0) -> list[str]:
+    """Game keys every drawn agent played: the given ones, or `n` picked at random (seeded), taking
+    the difficulties in turn so that each appears; sorted by difficulty."""
+    common = set.intersection(*(set(g) for g in by_agent.values()))
+    any_games = next(iter(by_agent.values()))
+    if keys:
+        missing = [k for k in keys if k not in common]
+        if missing:
+            raise ValueError(f"games not played by every agent drawn: {', '.join(missing)}")
+        return list(keys)
+    pool = sorted(k for k in common if not difficulties or any_games[k].game.difficulty in difficulties)
+    if not pool:
+        raise ValueError("no game matches (check --difficulty)")
+    rng = np.random.default_rng(seed)
+    by_d: dict[int, list[str]] = {}
+    for k in rng.permutation(pool):
+        by_d.setdefault(any_games[k].game.difficulty, []).append(str(k))
+    picked = []
+    while len(picked) < min(n, len(pool)):
+        for d in sorted(by_d):
+            if by_d[d] and len(picked) < n:
+                picked.append(by_d[d].pop())
+    return sorted(picked, key=lambda k: (any_games[k].game.difficulty, k))
+
+
+# -- first-move probabilities -----------------------------------------------------------------
+
+@dataclass
+class FirstStepProbs:
+    start: Cell
+    goals: list[Cell]          # every other cell of the grid, row-major
+    probs: np.ndarray          # [areas, goals, 8]: the agent's first-move distribution
+    agent: str
+    split: str
+
+    @property
+    def n_areas(self) -> int:
+        return self.probs.shape[0]
+
+    @property
+    def mean(self) -> np.ndarray:
+        """[goals, 8] averaged over areas."""
+        return self.probs.mean(0)
+
+    def distance(self, goal: Cell) -> int:
+        return chebyshev(self.start, goal)
+
+    def by_distance(self) -> dict[int, np.ndarray]:
+        """{d: [8]} mean first-move distribution over areas and goals at Chebyshev distance d."""
+        ds = np.array([self.distance(g) for g in self.goals])
+        return {int(d): self.probs[:, ds == d].mean((0, 1)) for d in sorted(set(ds))}
+
+    def to_dict(self) -> dict:
+        return {"agent": self.agent, "split": self.split, "start": list(self.start), "areas": self.n_areas,
+                "goals": [{"goal": list(g), "distance": self.distance(g), "mean_probs": self.mean[i].tolist()}
+                          for i, g in enumerate(self.goals)],
+                "by_distance": {str(d): p.tolist() for d, p in self.by_distance().items()}}
+
+
+def first_step_probs(agent: Agent, dataset: PreparedDataset, split: str, start: Cell = (0, 0),
+                     progress: bool = False) -> FirstStepProbs:
+    """The agent's distribution over its first move from `start`, for every goal cell of every area."""
+    if agent.kind != "walk":
+        raise ValueError(f"{agent.name} does not walk: it has no first-move distribution")
+    grid = dataset.grid
+    start = tuple(start)
+    if not grid.inside(start):
+        raise ValueError(f"start {start} is outside the {grid.rows}x{grid.cols} grid")
+    areas = dataset.split_indices(split)
+    if not areas:
+        raise ValueError(f"dataset {dataset.name!r} has no areas in split {split!r}")
+    goals = [c for c in grid.cells() if c != start]
+    with_masks = dataset.building_class is not None and dataset.masks is not None
+    out = np.empty((len(areas), len(goals), 8))
+    rng = np.random.default_rng(0)
+    for i, ai in enumerate(tqdm(areas, desc=f"{agent.name} first moves", disable=not progress, unit="area")):
+        mask = dataset.building_mask(ai) if with_masks else None
+        for j, goal in enumerate(goals):
+            game = GameSpec(dataset.hash, dataset.area_ids[ai], start, goal, 10, None, split)
+            ctx = GameContext(dataset.areas[ai], grid, start, goal, 10, mask)
+            out[i, j] = play(agent, ctx, game, True, rng, forced_actions=[0]).steps[0].probs
+    return FirstStepProbs(start, goals, out, agent.name, split)
