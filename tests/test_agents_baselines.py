@@ -211,3 +211,24 @@ def test_committed_checkpoints_are_listed_with_their_specs(ckpts):
     for s in offered[1:]:
         if not s.startswith("global"):
             build(s)   # every offered spec builds
+
+
+def test_local_with_a_mask_channel_reads_the_building_masks(tiny_dataset):
+    torch.manual_seed(0)
+    net = PairEmbedder(EmbedderConfig(in_channels=4))
+    agent = LocalAgent(net)
+    assert agent.needs_masks
+    g = tiny_dataset.games("test", 10)[0]
+    ctx = context_for(tiny_dataset, g)
+    t = play(agent, ctx, g, True)
+    mask = ctx.building_mask[None]
+    cur = torch.cat([(torch.from_numpy(patch_at(ctx.area, GRID, g.start))[None] - 0.5) / 0.25,
+                     torch.from_numpy(patch_at(mask, GRID, g.start, (0.0,)))[None]], 1)
+    goal = torch.cat([(torch.from_numpy(patch_at(ctx.area, GRID, g.goal))[None] - 0.5) / 0.25,
+                      torch.from_numpy(patch_at(mask, GRID, g.goal, (0.0,)))[None]], 1)
+    with torch.no_grad():
+        _, logits = net(cur, goal)
+    assert t.steps[0].action == int(logits.argmax())
+    ctx.building_mask = None
+    with pytest.raises(ValueError, match="needs building masks"):
+        play(agent, ctx, g, True)
