@@ -77,7 +77,7 @@ class LocalAgent(Agent):
             x = torch.cat([x, torch.from_numpy(np.ascontiguousarray(mask))[None]], 1)
         return x
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def logits(self, obs: Observation) -> torch.Tensor:
         _, logits = self.embedder(self._prepare(obs.patch, obs.patch_mask), self._prepare(obs.goal, obs.goal_mask))
         return logits[0]

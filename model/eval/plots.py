@@ -22,6 +22,7 @@ from model.io import atomic_write_bytes
 # Path colours: none of them the start's green or the goal's red.
 PALETTE = ("#1f77b4", "#ff7f0e", "#9467bd", "#17becf", "#e377c2", "#bcbd22", "#8c564b", "#7f7f7f",
            "#000000", "#aec7e8")
+MARKERS = ("o", "s", "^", "D")   # a second round of colours gets another marker
 ARROWS = ("↑", "↗", "→", "↘", "↓", "↙", "←", "↖")
 
 
@@ -57,7 +58,8 @@ def difficulty_figure(report: dict, T: int, out: Path, agents: list[str] | None 
         lo = np.array([by[str(int(d))]["success_ci95"][0] for d in x])
         hi = np.array([by[str(int(d))]["success_ci95"][1] for d in x])
         xs = x + (i - (len(rows) - 1) / 2) * width * 0.35   # a small dodge so the intervals do not overlap
-        ax.errorbar(xs, y, yerr=[y - lo, hi - y], marker="o", ms=5, capsize=3, lw=1.8,
+        ax.errorbar(xs, y, yerr=[y - lo, hi - y], marker=MARKERS[(i // len(PALETTE)) % len(MARKERS)], ms=5,
+                    capsize=3, lw=1.8,
                     color=PALETTE[i % len(PALETTE)], ls="--" if r["play"] == "stochastic" else "-",
                     label=_label(r, both))
     ax.set_xticks(ds, [f"{d}" for d in ds])
