@@ -38,6 +38,16 @@ def cmd_import(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_synth(a: argparse.Namespace) -> int:
+    from model.data import synth
+
+    out = Path(a.out) if a.out else datasets_dir() / "synth"
+    synth.generate(out, seed=a.seed, images=a.images, size=a.size, overwrite=a.overwrite,
+                   progress=not a.quiet, workers=a.workers)
+    print_info(out)
+    return 0
+
+
 def print_info(path: Path, as_json: bool = False) -> None:
     from model.data.dataset import SPLITS, PreparedDataset
 
@@ -103,6 +113,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     imp.add_argument("--credit", default="", help="folder: credit line to record")
     imp.add_argument("--quiet", action="store_true", help="no progress bar")
     imp.set_defaults(func=cmd_import)
+
+    from model.data.scenes import SCENE_PX
+    from model.data.synth import DEFAULT_IMAGES, DEFAULT_SEED
+
+    syn = dsub.add_parser("synth", help="generate the embedded default dataset (procedural aerial scenes)",
+                          description="Render procedural aerial scenes (deterministic per seed, no download) "
+                                      "and import them like any imagery.")
+    syn.add_argument("--out", help="output folder (default: datasets/synth)")
+    syn.add_argument("--seed", type=int, default=DEFAULT_SEED, help=f"scene and split seed (default {DEFAULT_SEED})")
+    syn.add_argument("--images", type=int, default=DEFAULT_IMAGES,
+                     help=f"number of scenes; each gives 9 areas of 500 px (default {DEFAULT_IMAGES})")
+    syn.add_argument("--size", type=int, default=SCENE_PX, help=f"scene side in px (default {SCENE_PX})")
+    syn.add_argument("--workers", type=int, help="rendering processes (default: one per core, at most 4)")
+    syn.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    syn.add_argument("--quiet", action="store_true", help="no progress bar")
+    syn.set_defaults(func=cmd_synth)
 
     info = dsub.add_parser("info", help="counts per split and difficulty")
     info.add_argument("dataset", help="dataset folder or name under datasets/")

@@ -41,10 +41,18 @@ class ImportFailed(ValueError):
 @dataclass
 class SourceImage:
     rel: str                      # path relative to the import root (posix), used in ids
-    image: Path
+    image: Path | None            # None for an in-memory source (see `render`)
     mask: Path | None = None
     split: str | None = None      # the source's own split, if it has one
     metres_per_px: float | None = None
+    # An in-memory source (the synthetic default): returns (RGB uint8 HxWx3, class ids uint8 HxW).
+    # It must be deterministic: the same call gives the same arrays (resume and hashes rely on it).
+    render: Callable[[], tuple[np.ndarray, np.ndarray | None]] | None = None
+
+    def has_mask(self, info: "SourceInfo") -> bool:
+        if self.render is not None:
+            return True
+        return self.mask is not None and info.decode_mask is not None
 
 
 MaskDecoder = Callable[[Image.Image, Path], np.ndarray]
@@ -60,6 +68,7 @@ class SourceInfo:
     building_class: int | None = None
     decode_mask: MaskDecoder | None = None
     metres_per_px: float | None = None
+    provenance: dict = field(default_factory=dict)   # e.g. generator seed and version (into the manifest)
 
 
 @dataclass(frozen=True)
@@ -145,8 +154,14 @@ def file_sha256(path: Path) -> str:
 
 def _cut_source(src: SourceImage, info: SourceInfo, opt: ImportOptions) -> dict:
     """All kept areas of one source image, with provenance and the no-data decisions."""
-    img = read_rgb(src.image)
-    mask = read_mask(src, info, img.shape[:2]) if src.mask is not None else None
+    if src.render is not None:
+        img, mask = src.render()
+        hashes = {"source_sha256": sha256_array(img), "mask_sha256": sha256_array(mask) if mask is not None else None}
+    else:
+        img = read_rgb(src.image)
+        mask = read_mask(src, info, img.shape[:2]) if src.mask is not None else None
+        hashes = {"source_sha256": file_sha256(src.image),
+                  "mask_sha256": file_sha256(src.mask) if src.mask is not None else None}
     ap = AreaParams(opt.world_px(src), opt.area_px, opt.border, opt.max_nodata_per_patch)
     grid = opt.grid
     areas, masks, meta, dropped = [], [], [], []
@@ -166,7 +181,7 @@ def _cut_source(src: SourceImage, info: SourceInfo, opt: ImportOptions) -> dict:
             entry["mask_sha256"] = sha256_array(m)
         meta.append(entry)
     return {"areas": areas, "masks": masks, "meta": meta, "dropped": dropped,
-            "size_wh": [img.shape[1], img.shape[0]], "world_px": ap.world_px}
+            "size_wh": [img.shape[1], img.shape[0]], "world_px": ap.world_px, **hashes}
 
 
 def _assign_splits(sources: list[SourceImage], opt: ImportOptions) -> list[str]:
@@ -200,7 +215,7 @@ def build_dataset(out: Path, name: str, sources: list[SourceImage], info: Source
 
     partial = out.with_name(f".{out.name}.partial")
     job = {"name": name, "kind": info.kind, "options": asdict(opt), "sources": [s.rel for s in sources],
-           "code_version": model.__version__}
+           "provenance": info.provenance, "code_version": model.__version__}
     job_file = partial / "job.json"
     if partial.exists() and (not job_file.exists() or json.loads(job_file.read_text()) != job):
         shutil.rmtree(partial)   # a different import was interrupted here: start afresh
@@ -217,7 +232,8 @@ def build_dataset(out: Path, name: str, sources: list[SourceImage], info: Source
             tmp = part.with_suffix(".tmp.npz")
             np.savez(tmp, areas=np.stack(r["areas"]) if r["areas"] else np.zeros((0, 3, opt.area_px, opt.area_px), np.float32),
                      masks=np.stack(r["masks"]) if r["masks"] else np.zeros((0, opt.area_px, opt.area_px), np.uint8),
-                     meta=np.array(json.dumps({k: r[k] for k in ("meta", "dropped", "size_wh", "world_px")})))
+                     meta=np.array(json.dumps({k: r[k] for k in ("meta", "dropped", "size_wh", "world_px",
+                                                                         "source_sha256", "mask_sha256")})))
             os.replace(tmp, part)
         _assemble(partial, out, name, sources, info, opt)
     except KeyboardInterrupt:
@@ -240,7 +256,7 @@ def _assemble(partial: Path, out: Path, name: str, sources: list[SourceImage], i
     if n == 0:
         raise ImportFailed(f"{info.root}: no search areas left (images smaller than the area size, "
                            f"or every area dropped as no-data)")
-    has_masks = info.decode_mask is not None and all(s.mask is not None for s in sources)
+    has_masks = all(s.has_mask(info) for s in sources)
 
     final = partial / "dataset"
     shutil.rmtree(final, ignore_errors=True)
@@ -260,9 +276,9 @@ def _assemble(partial: Path, out: Path, name: str, sources: list[SourceImage], i
         for e in meta["meta"]:
             entries.append({**e, "index": len(entries), "split": splits[i]})
         k += m
-        per_source.append({"source": src.rel, "source_sha256": file_sha256(src.image),
-                           "mask": Path(src.mask).name if src.mask else None,
-                           "mask_sha256": file_sha256(src.mask) if src.mask else None,
+        per_source.append({"source": src.rel, "source_sha256": meta["source_sha256"],
+                           "mask": Path(src.mask).name if src.mask else "generated" if meta["mask_sha256"] else None,
+                           "mask_sha256": meta["mask_sha256"],
                            "size_wh": meta["size_wh"], "world_px": meta["world_px"], "split": splits[i],
                            "areas_kept": len(meta["meta"]), "areas_dropped": meta["dropped"]})
     areas.flush()
@@ -289,7 +305,7 @@ def _assemble(partial: Path, out: Path, name: str, sources: list[SourceImage], i
         "dataset_hash": hashlib.sha256(content.encode()).hexdigest(),
         "code_version": model.__version__,
         "source": {"kind": info.kind, "root": info.root, "licence": info.licence, "credit": info.credit,
-                   "metres_per_px": info.metres_per_px},
+                   "metres_per_px": info.metres_per_px, **info.provenance},
         "options": asdict(opt),
         "grid": {"rows": grid.rows, "cols": grid.cols, "patch": grid.patch, "gap": grid.gap, "area_px": grid.area_px},
         "preprocessing": "float [0,1] -> bilinear antialiased resize to area_px + 2*border -> centre crop area_px",
