@@ -65,7 +65,18 @@ def nodata_map(crop_hwc_uint8: np.ndarray) -> np.ndarray:
     are near-white but rarely exact over large regions, and the per-patch rule below only drops
     an area when a whole patch is mostly such pixels.
     """
-    return (crop_hwc_uint8 == 255).all(-1) | (crop_hwc_uint8 == 0).all(-1)
+    r, g, b = crop_hwc_uint8[..., 0], crop_hwc_uint8[..., 1], crop_hwc_uint8[..., 2]
+    return ((r == 255) & (g == 255) & (b == 255)) | ((r == 0) & (g == 0) & (b == 0))
+
+
+def pure_white_count(crop_hwc_uint8: np.ndarray) -> int:
+    """Pixels exactly (255, 255, 255): what the original AiRLoc code counted (it dropped an area
+    with 100 or more of them, which also drops bright roofs; recorded for comparison only)."""
+    r, g, b = crop_hwc_uint8[..., 0], crop_hwc_uint8[..., 1], crop_hwc_uint8[..., 2]
+    return int(((r == 255) & (g == 255) & (b == 255)).sum())
+
+
+ORIGINAL_RULE_WHITE_PX = 100   # the original code's threshold of pure-white pixels per area
 
 
 def worst_patch_nodata(crop_hwc_uint8: np.ndarray, grid: Grid, p: AreaParams) -> float:

@@ -68,6 +68,8 @@ def print_info(path: Path, as_json: bool = False) -> None:
     print(f"  hash {ds.hash[:16]}  grid {g['rows']}x{g['cols']} of {g['patch']} px, gap {g['gap']}, area {g['area_px']} px")
     f = m["filter"]
     print(f"  areas: {f['kept']} kept of {f['considered']} ({f['dropped']} dropped: {f['rule']})")
+    if "original_rule_drops" in f:
+        print(f"  (the original code's rule, >= 100 pure-white px per area, would drop {f['original_rule_drops']})")
     print(f"  masks: {', '.join(m['classes']) if m['has_masks'] else 'none'}")
     ds_ = list(range(1, ds.grid.max_distance + 1))
     print(f"  {'split':<6} {'sources':>7} {'areas':>6} {'games':>6}  " + " ".join(f"d={d:<3}" for d in ds_))

@@ -25,7 +25,8 @@ from PIL import Image, UnidentifiedImageError
 from tqdm import tqdm
 
 import model
-from model.data.areas import AreaParams, area_boxes, sha256_array, to_area, to_area_mask, worst_patch_nodata
+from model.data.areas import (ORIGINAL_RULE_WHITE_PX, AreaParams, area_boxes, pure_white_count, sha256_array,
+                              to_area, to_area_mask, worst_patch_nodata)
 from model.data.dataset import FORMAT_VERSION, SPLITS
 from model.data.games import draw_games, games_to_csv
 from model.env.grid import Grid
@@ -168,13 +169,14 @@ def _cut_source(src: SourceImage, info: SourceInfo, opt: ImportOptions) -> dict:
     for (x, y, w, h) in area_boxes(img.shape[1], img.shape[0], ap.world_px):
         crop = img[y:y + h, x:x + w]
         worst = worst_patch_nodata(crop, grid, ap)
+        white = pure_white_count(crop)
         if worst > ap.max_nodata_per_patch:
-            dropped.append({"box_xywh": [x, y, w, h], "worst_patch_nodata": round(worst, 4)})
+            dropped.append({"box_xywh": [x, y, w, h], "worst_patch_nodata": round(worst, 4), "pure_white_px": white})
             continue
         area = to_area(crop, ap)
         areas.append(area)
         entry = {"id": f"{slug(src.rel)}_x{x}_y{y}", "source": src.rel, "box_xywh": [x, y, w, h],
-                 "area_sha256": sha256_array(area), "worst_patch_nodata": round(worst, 4)}
+                 "area_sha256": sha256_array(area), "worst_patch_nodata": round(worst, 4), "pure_white_px": white}
         if mask is not None:
             m = to_area_mask(mask[y:y + h, x:x + w], ap)
             masks.append(m)
@@ -315,7 +317,10 @@ def _assemble(partial: Path, out: Path, name: str, sources: list[SourceImage], i
         "filter": {"rule": f"drop an area if any {grid.rows}x{grid.cols} grid patch has more than "
                            f"{opt.max_nodata_per_patch:.0%} no-data pixels (exactly white or exactly black "
                            f"in all bands)",
-                   "considered": considered, "dropped": dropped, "kept": n},
+                   "considered": considered, "dropped": dropped, "kept": n,
+                   # for comparison: areas the original code's rule (>= 100 pure-white px) would drop
+                   "original_rule_drops": sum(a["pure_white_px"] >= ORIGINAL_RULE_WHITE_PX
+                                              for a in entries + [d for p in per_source for d in p["areas_dropped"]])},
         "counts": {s: {"areas": sum(e["split"] == s for e in entries),
                        "sources": sum(p["split"] == s for p in per_source)} for s in SPLITS},
         "sources": per_source,
