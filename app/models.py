@@ -1,0 +1,170 @@
+"""Database tables (SQLAlchemy 2). Human and agent play share `plays` and `moves`.
+
+    studies        one row per study definition served (its definition as JSON, open or closed)
+    participants   one per person per study: external id, state, last seen, completion code
+    refusals       a declined consent: the study and the time, nothing about the person
+    games          a game (model.records.GameSpec): dataset hash, area, start, goal, T; key = GameSpec.key
+    plays          one actor playing one game: actor / actor_kind (human | agent), practice flag,
+                   the opaque token the browser knows it by, status, clock, outcome
+    moves          one row per move: step index, from/to cell, outcome after it, timings;
+                   agents fill probs/think_ms (issue 5), humans reaction_ms/time_left_s
+    patch_tokens   opaque names of the images a player has been shown (goal, visited cells)
+    events         page events (load, refresh, focus lost...), refused moves, state changes
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from sqlalchemy import (JSON, Boolean, Float, ForeignKey, Index, Integer, String, Text, UniqueConstraint)
+from sqlalchemy.orm import Mapped, mapped_column, relationship
+
+from app.db import Base, UTCDateTime
+
+# Participant states (issue 4): the study's own life cycle of one person.
+CONSENTED, PRACTISING, PLAYING, FINISHED, WITHDRAWN, TIMED_OUT = (
+    "consented", "practising", "playing", "finished", "withdrawn", "timed_out")
+PARTICIPANT_STATES = (CONSENTED, PRACTISING, PLAYING, FINISHED, WITHDRAWN, TIMED_OUT)
+
+# Play statuses: assigned (not started), playing (clock running), finished (outcome set),
+# released (an abandoned scored slot given back to the pool, never started).
+ASSIGNED, STARTED, DONE, RELEASED = "assigned", "playing", "finished", "released"
+
+HUMAN, AGENT = "human", "agent"
+
+
+class Study(Base):
+    __tablename__ = "studies"
+
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    title: Mapped[str] = mapped_column(String(200))
+    definition: Mapped[dict] = mapped_column(JSON)
+    definition_sha256: Mapped[str] = mapped_column(String(64))
+    dataset_hash: Mapped[str] = mapped_column(String(64))
+    is_open: Mapped[bool] = mapped_column(Boolean, default=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    updated_at: Mapped[datetime] = mapped_column(UTCDateTime)
+
+
+class Participant(Base):
+    __tablename__ = "participants"
+    __table_args__ = (UniqueConstraint("study_id", "external_id"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_id: Mapped[str] = mapped_column(ForeignKey("studies.id"))
+    external_id: Mapped[str] = mapped_column(String(128))      # PROLIFIC_PID, participant=..., or anon-...
+    id_source: Mapped[str] = mapped_column(String(16))          # prolific | param | anonymous
+    prolific_study_id: Mapped[str | None] = mapped_column(String(128))
+    prolific_session_id: Mapped[str | None] = mapped_column(String(128))
+    # sha256 of the secret in the participant's cookie (the secret itself is never stored)
+    cookie_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    state: Mapped[str] = mapped_column(String(16))
+    completion_code: Mapped[str] = mapped_column(String(64))
+    consented_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    last_seen_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    scored_started_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    user_agent: Mapped[str | None] = mapped_column(String(400))
+
+    plays: Mapped[list["Play"]] = relationship(back_populates="participant", order_by="Play.id")
+
+
+class Refusal(Base):
+    __tablename__ = "refusals"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_id: Mapped[str] = mapped_column(ForeignKey("studies.id"))
+    at: Mapped[datetime] = mapped_column(UTCDateTime)
+
+
+class Game(Base):
+    __tablename__ = "games"
+
+    key: Mapped[str] = mapped_column(String(200), primary_key=True)   # model.records.GameSpec.key
+    dataset_hash: Mapped[str] = mapped_column(String(64))
+    area_id: Mapped[str] = mapped_column(String(200))
+    split: Mapped[str] = mapped_column(String(8))
+    start_row: Mapped[int] = mapped_column(Integer)
+    start_col: Mapped[int] = mapped_column(Integer)
+    goal_row: Mapped[int] = mapped_column(Integer)
+    goal_col: Mapped[int] = mapped_column(Integer)
+    max_moves: Mapped[int] = mapped_column(Integer)
+    difficulty: Mapped[int] = mapped_column(Integer)
+
+
+class Play(Base):
+    __tablename__ = "plays"
+    __table_args__ = (Index("ix_plays_study_game", "study_id", "game_key"),
+                      Index("ix_plays_participant", "participant_id"))
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    token: Mapped[str] = mapped_column(String(64), unique=True)     # the only name the browser knows
+    study_id: Mapped[str | None] = mapped_column(ForeignKey("studies.id"))
+    game_key: Mapped[str] = mapped_column(ForeignKey("games.key"))
+    actor: Mapped[str] = mapped_column(String(128))                # participant external id or agent name
+    actor_kind: Mapped[str] = mapped_column(String(8))             # human | agent
+    participant_id: Mapped[int | None] = mapped_column(ForeignKey("participants.id"))
+    practice: Mapped[bool] = mapped_column(Boolean, default=False)
+    ordinal: Mapped[int] = mapped_column(Integer)                  # position in the actor's sequence
+    status: Mapped[str] = mapped_column(String(10))
+    time_limit_s: Mapped[float | None] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    deadline_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    outcome: Mapped[str | None] = mapped_column(String(16))        # success | out_of_moves | timeout
+    n_moves: Mapped[int] = mapped_column(Integer, default=0)
+    final_row: Mapped[int | None] = mapped_column(Integer)
+    final_col: Mapped[int | None] = mapped_column(Integer)
+    meta: Mapped[dict | None] = mapped_column(JSON)                 # agents: checkpoint, seed... (issue 5)
+
+    game: Mapped[Game] = relationship()
+    participant: Mapped[Participant | None] = relationship(back_populates="plays")
+    moves: Mapped[list["Move"]] = relationship(back_populates="play", order_by="Move.step")
+
+
+class Move(Base):
+    __tablename__ = "moves"
+    __table_args__ = (UniqueConstraint("play_id", "step"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    play_id: Mapped[int] = mapped_column(ForeignKey("plays.id"))
+    step: Mapped[int] = mapped_column(Integer)                      # 1-based move index in the game
+    action: Mapped[int] = mapped_column(Integer)                    # 0 = up, then clockwise
+    from_row: Mapped[int] = mapped_column(Integer)
+    from_col: Mapped[int] = mapped_column(Integer)
+    to_row: Mapped[int] = mapped_column(Integer)
+    to_col: Mapped[int] = mapped_column(Integer)
+    outcome: Mapped[str] = mapped_column(String(16))               # the game's outcome after this move
+    server_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    reaction_ms: Mapped[float | None] = mapped_column(Float)        # humans: client performance.now() delta
+    time_left_s: Mapped[float | None] = mapped_column(Float)        # humans: server clock at the move
+    probs: Mapped[list | None] = mapped_column(JSON)                # agents: policy distribution
+    think_ms: Mapped[float | None] = mapped_column(Float)           # agents: time to choose
+
+    play: Mapped[Play] = relationship(back_populates="moves")
+
+
+class PatchToken(Base):
+    __tablename__ = "patch_tokens"
+    __table_args__ = (UniqueConstraint("play_id", "role", "row", "col"),)
+
+    token: Mapped[str] = mapped_column(String(64), primary_key=True)
+    play_id: Mapped[int] = mapped_column(ForeignKey("plays.id"))
+    role: Mapped[str] = mapped_column(String(8))                    # goal | seen
+    row: Mapped[int] = mapped_column(Integer)
+    col: Mapped[int] = mapped_column(Integer)
+
+
+class Event(Base):
+    __tablename__ = "events"
+    __table_args__ = (Index("ix_events_participant", "participant_id"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_id: Mapped[str] = mapped_column(ForeignKey("studies.id"))
+    participant_id: Mapped[int | None] = mapped_column(ForeignKey("participants.id"))
+    play_id: Mapped[int | None] = mapped_column(ForeignKey("plays.id"))
+    kind: Mapped[str] = mapped_column(String(32))
+    at: Mapped[datetime] = mapped_column(UTCDateTime)
+    client_ms: Mapped[float | None] = mapped_column(Float)         # performance.now() when sent
+    detail: Mapped[dict | None] = mapped_column(JSON)

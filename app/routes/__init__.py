@@ -1,0 +1,1 @@
+"""Thin HTTP handlers: participant pages, the game API, images, page events."""

@@ -1,0 +1,1 @@
+"""Study logic behind the routes: studies, participants, assignment, game sessions, images."""

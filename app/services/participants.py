@@ -1,0 +1,170 @@
+"""A participant's life in a study: identity, consent, cookie, state, last seen, completion.
+
+States: consented -> practising -> playing -> finished; withdrawn (by the participant) and
+timed_out (unseen for the study's release time; undone when they come back) from any of the
+first three.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import secrets
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app import models as m
+from app.errors import ApiError
+from app.services.studies import LoadedStudy
+
+ID_PATTERN = re.compile(r"^[A-Za-z0-9_.@:+-]{1,128}$")
+CODE_ALPHABET = "ABCDEFGHJKLMNPQRSTUVWXYZ23456789"   # no 0/O, 1/I: codes are typed by hand
+ACTIVE = (m.CONSENTED, m.PRACTISING, m.PLAYING)
+
+
+@dataclass(frozen=True)
+class Identity:
+    """Who the entry link says the participant is (external_id None: generate an anonymous one)."""
+
+    external_id: str | None = None
+    source: str = "anonymous"                  # prolific | param | anonymous
+    prolific_study_id: str | None = None
+    prolific_session_id: str | None = None
+
+    def form_fields(self) -> dict[str, str]:
+        """The URL parameters that carry this identity on to the consent form."""
+        if self.source == "prolific":
+            f = {"PROLIFIC_PID": self.external_id}
+            if self.prolific_study_id:
+                f["STUDY_ID"] = self.prolific_study_id
+            if self.prolific_session_id:
+                f["SESSION_ID"] = self.prolific_session_id
+            return f
+        return {"participant": self.external_id} if self.external_id else {}
+
+
+def identity_from(params) -> Identity:
+    """Identity from URL or form parameters; raises ValueError naming a malformed one."""
+    def get(name: str) -> str | None:
+        v = params.get(name)
+        if v is None or v == "":
+            return None
+        if not ID_PATTERN.match(v):
+            raise ValueError(f"{name} must be 1-128 letters, digits or _.@:+- characters")
+        return v
+
+    pid, generic = get("PROLIFIC_PID"), get("participant")
+    if pid:
+        return Identity(pid, "prolific", get("STUDY_ID"), get("SESSION_ID"))
+    if generic:
+        return Identity(generic, "param")
+    return Identity()
+
+
+def hash_secret(secret: str) -> str:
+    return hashlib.sha256(secret.encode()).hexdigest()
+
+
+def cookie_name(study_id: str) -> str:
+    return f"airloc_{study_id}"
+
+
+def by_cookie(db: Session, study_id: str, secret: str | None) -> m.Participant | None:
+    if not secret or len(secret) > 100:
+        return None
+    p = db.scalar(select(m.Participant).where(m.Participant.cookie_hash == hash_secret(secret)))
+    return p if p is not None and p.study_id == study_id else None
+
+
+def by_external_id(db: Session, study_id: str, external_id: str) -> m.Participant | None:
+    return db.scalar(select(m.Participant).where(m.Participant.study_id == study_id,
+                                                 m.Participant.external_id == external_id))
+
+
+def new_code() -> str:
+    return "".join(secrets.choice(CODE_ALPHABET) for _ in range(8))
+
+
+def consent(db: Session, study: LoadedStudy, who: Identity, now: datetime,
+            user_agent: str | None = None) -> tuple[m.Participant, str, bool]:
+    """Join the study (or resume: the same id never starts twice). Returns (participant,
+    new cookie secret, resumed). Resuming issues a new secret: the newest browser holds it."""
+    secret = secrets.token_urlsafe(32)
+    existing = by_external_id(db, study.id, who.external_id) if who.external_id else None
+    if existing is not None:
+        existing.cookie_hash = hash_secret(secret)
+        log(db, existing, "resumed", now, detail={"via": "entry link"})
+        touch(db, study, existing, now)
+        return existing, secret, True
+    external = who.external_id or f"anon-{secrets.token_hex(8)}"
+    p = m.Participant(study_id=study.id, external_id=external, id_source=who.source,
+                      prolific_study_id=who.prolific_study_id, prolific_session_id=who.prolific_session_id,
+                      cookie_hash=hash_secret(secret), state=m.CONSENTED,
+                      completion_code=study.definition.completion.code or new_code(),
+                      consented_at=now, last_seen_at=now, user_agent=(user_agent or "")[:400] or None)
+    db.add(p)
+    db.flush()
+    log(db, p, "consented", now)
+    return p, secret, False
+
+
+def refuse(db: Session, study: LoadedStudy, now: datetime) -> None:
+    """A declined consent: only the fact and the time are stored."""
+    db.add(m.Refusal(study_id=study.id, at=now))
+
+
+def log(db: Session, p: m.Participant | None, kind: str, now: datetime, study_id: str | None = None,
+        play: m.Play | None = None, client_ms: float | None = None, detail: dict | None = None) -> None:
+    db.add(m.Event(study_id=study_id or p.study_id, participant_id=p.id if p else None,
+                   play_id=play.id if play else None, kind=kind, at=now, client_ms=client_ms, detail=detail))
+
+
+def touch(db: Session, study: LoadedStudy, p: m.Participant, now: datetime) -> None:
+    """The participant was seen now. One who had timed out is back: restore their state and
+    give them scored games again for the slots that were released."""
+    p.last_seen_at = now
+    if p.state != m.TIMED_OUT:
+        return
+    from app.services import assignment
+
+    plays = list(p.plays)
+    if p.scored_started_at is not None:
+        p.state = m.PLAYING
+        assignment.assign_scored(db, study, p, now)
+    else:
+        p.state = m.PRACTISING if any(x.practice for x in plays) else m.CONSENTED
+    log(db, p, "back_after_timeout", now, detail={"state": p.state})
+
+
+def require_active(p: m.Participant) -> None:
+    if p.state == m.WITHDRAWN:
+        raise ApiError(409, "withdrawn", "you have withdrawn from this study")
+    if p.state == m.FINISHED:
+        raise ApiError(409, "finished", "you have finished this study")
+
+
+def withdraw(db: Session, p: m.Participant, now: datetime) -> None:
+    if p.state in (m.WITHDRAWN, m.FINISHED):
+        return
+    p.state = m.WITHDRAWN
+    for play in p.plays:
+        if play.status == m.ASSIGNED and not play.practice:
+            play.status = m.RELEASED
+    log(db, p, "withdrew", now)
+
+
+def after_play(db: Session, p: m.Participant, now: datetime) -> None:
+    """Finish the participant once every scored game is played."""
+    if p.state != m.PLAYING:
+        return
+    scored = [x for x in p.plays if not x.practice and x.status != m.RELEASED]
+    if scored and all(x.status == m.DONE for x in scored):
+        p.state, p.finished_at = m.FINISHED, now
+        log(db, p, "finished", now)
+
+
+def abandoned_before(study: LoadedStudy, now: datetime) -> datetime:
+    return now - timedelta(minutes=study.definition.assignment.release_after_min)

@@ -1,0 +1,100 @@
+"""Helpers for tests and tools that run the study app: a settable clock, a study file for
+any prepared dataset, and a real server on a free local port (for browser tests)."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from contextlib import contextmanager
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+from typing import Iterator
+
+
+class FakeClock:
+    """A clock that moves only when told (tests of deadlines and release times)."""
+
+    def __init__(self, start: datetime | None = None):
+        self.now = start or datetime(2030, 1, 1, 12, 0, tzinfo=timezone.utc)
+
+    def __call__(self) -> datetime:
+        return self.now
+
+    def advance(self, seconds: float) -> None:
+        self.now += timedelta(seconds=seconds)
+
+
+def study_toml(dataset: Path | str, study_id: str = "t", per_difficulty: dict[int, int] | None = None,
+               time_limit_s: float = 60, release_after_min: float = 30, code: str = "",
+               redirect_url: str = "", split: str = "test", practice_split: str = "train") -> str:
+    mix = per_difficulty or {1: 1, 2: 1, 3: 1, 4: 1}
+    mix_s = ", ".join(f"{d} = {n}" for d, n in mix.items())
+    return f'''id = "{study_id}"
+title = "Test study {study_id}"
+dataset = "{Path(dataset).as_posix()}"
+split = "{split}"
+practice_split = "{practice_split}"
+[games]
+per_difficulty = {{ {mix_s} }}
+time_limit_s = {time_limit_s}
+[assignment]
+release_after_min = {release_after_min}
+[completion]
+code = "{code}"
+redirect_url = "{redirect_url}"
+[text]
+consent = "You agree to play a few games."
+instructions = """Find the goal.
+
+- Q W E, A D, Z X C move you."""
+'''
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def running_server(app, port: int | None = None) -> Iterator[str]:
+    """Serve `app` with uvicorn in a thread on 127.0.0.1; yields the base URL."""
+    import uvicorn
+
+    port = port or free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while not server.started:
+        if time.monotonic() > deadline or not thread.is_alive():
+            raise RuntimeError("the test server did not start")
+        time.sleep(0.02)
+    try:
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(10)
+
+
+def build_test_dataset(root: Path, sizes: tuple[tuple[int, int], ...] = ((1020, 510), (520, 510), (520, 510)),
+                       fractions: tuple[float, float, float] = (0.34, 0.33, 0.33), seed: int = 0):
+    """A small prepared dataset of random images (one source image per split by default):
+    sizes are (width, height) of the source images, each 500 px of which makes one area."""
+    import numpy as np
+    from PIL import Image
+
+    from model.data import importers
+    from model.data.dataset import PreparedDataset
+    from model.data.prepare import ImportOptions, build_dataset
+
+    src = Path(root) / "src"
+    src.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    for i, (w, h) in enumerate(sizes):
+        Image.fromarray(rng.integers(20, 235, (h, w, 3), dtype=np.uint8)).save(src / f"img{i}.png")
+    sources, info = importers.folder(src)
+    out = Path(root) / "prepared"
+    build_dataset(out, "testdata", sources, info, ImportOptions(fractions=fractions), progress=False)
+    return PreparedDataset.open(out)

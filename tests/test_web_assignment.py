@@ -1,0 +1,125 @@
+"""Assignment of scored games: no overlap while unplayed games remain, balance after that,
+the difficulty mix, a shuffled order, released slots reused, and no race between joins."""
+
+from __future__ import annotations
+
+import threading
+from collections import Counter
+
+import pytest
+from sqlalchemy import select
+
+from app import models as m
+from app.db import init_schema, make_engine, session_factory
+from app.services import assignment, participants as pp, progress
+from app.services.studies import open_study, register
+from app.studies import parse_study
+from app.testing import FakeClock, build_test_dataset, study_toml
+
+MIX = {1: 2, 2: 2, 3: 2, 4: 2}     # 8 scored games from a list of 6 per difficulty
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    # two 3x2-area source images: 6 areas (24 games) for training, 6 for testing
+    return build_test_dataset(tmp_path_factory.mktemp("data"), sizes=((1520, 1010), (1520, 1010)),
+                              fractions=(0.5, 0.0, 0.5))
+
+
+@pytest.fixture
+def env(dataset, tmp_path):
+    study = open_study(parse_study(study_toml(dataset.path, per_difficulty=MIX), "s.toml"))
+    engine = make_engine(f"sqlite:///{tmp_path}/db.sqlite")
+    init_schema(engine)
+    sessions = session_factory(engine)
+    clock = FakeClock()
+    with sessions() as db:
+        register(db, study, clock())
+        db.commit()
+    return study, sessions, clock
+
+
+def join_and_assign(study, sessions, clock, name: str) -> list[str]:
+    with sessions() as db:
+        p, _, _ = pp.consent(db, study, pp.Identity(name, "param"), clock())
+        progress.begin_scored(db, study, p, clock())
+        db.commit()
+        return [x.game_key for x in sorted(p.plays, key=lambda x: x.ordinal) if not x.practice]
+
+
+def test_no_overlap_while_unplayed_games_remain_then_balanced(env):
+    study, sessions, clock = env
+    assert {d: len(p) for d, p in study.scored_pool.items()} == {1: 6, 2: 6, 3: 6, 4: 6}
+    sets = [join_and_assign(study, sessions, clock, f"p{i}") for i in range(3)]
+    for keys in sets:
+        assert len(keys) == 8 and len(set(keys)) == 8
+        assert Counter(study.by_key[k].difficulty for k in keys) == Counter(MIX)
+        assert len({study.by_key[k].area_id for k in keys}) >= 4      # spread over areas
+    everything = [k for keys in sets for k in keys]
+    assert len(set(everything[:16])) == 16          # p0 and p1 share nothing
+    # p2 needs 2 per difficulty, 2 unplayed remain per difficulty: still no overlap
+    assert len(set(everything)) == 24
+    # from now on every game is taken: loads stay within one of each other
+    for i in range(3, 6):
+        join_and_assign(study, sessions, clock, f"p{i}")
+        with sessions() as db:
+            load = assignment.loads(db, study)
+        counts = [load[g.key] for pool in study.scored_pool.values() for g in pool]
+        assert max(counts) - min(counts) <= 1, counts
+
+
+def test_order_is_shuffled(env):
+    study, sessions, clock = env
+    orders = {tuple(study.by_key[k].difficulty for k in join_and_assign(study, sessions, clock, f"p{i}"))
+              for i in range(6)}
+    assert len(orders) > 1       # 8!/(2!^4) = 2520 orders: six identical ones would be no shuffle
+
+
+def test_released_slots_go_to_the_next_participant(env):
+    study, sessions, clock = env
+    first = join_and_assign(study, sessions, clock, "gone")
+    join_and_assign(study, sessions, clock, "stays1")
+    join_and_assign(study, sessions, clock, "stays2")     # all 24 games are now taken once
+    clock.advance(29 * 60)
+    with sessions() as db:      # these two are seen again in time
+        for name in ("stays1", "stays2"):
+            pp.touch(db, study, pp.by_external_id(db, study.id, name), clock())
+        db.commit()
+    clock.advance(2 * 60)       # "gone" has not been seen for 31 minutes
+    fourth = join_and_assign(study, sessions, clock, "fourth")
+    assert set(fourth) == set(first)          # the released games are the only unplayed ones
+    with sessions() as db:
+        gone = pp.by_external_id(db, study.id, "gone")
+        assert gone.state == m.TIMED_OUT and {x.status for x in gone.plays} == {m.RELEASED}
+        assert {pp.by_external_id(db, study.id, n).state for n in ("stays1", "stays2")} == {m.PLAYING}
+
+
+def test_withdrawn_participants_games_count_as_unplayed(env):
+    study, sessions, clock = env
+    first = join_and_assign(study, sessions, clock, "w")
+    join_and_assign(study, sessions, clock, "a")
+    join_and_assign(study, sessions, clock, "b")
+    with sessions() as db:
+        pp.withdraw(db, pp.by_external_id(db, study.id, "w"), clock())
+        db.commit()
+    assert set(join_and_assign(study, sessions, clock, "next")) == set(first)
+
+
+def test_concurrent_joins_do_not_take_the_same_game(env):
+    study, sessions, clock = env
+    results, errors = {}, []
+
+    def worker(i):
+        try:
+            results[i] = join_and_assign(study, sessions, clock, f"c{i}")
+        except Exception as e:   # pragma: no cover - reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=worker, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    keys = [k for r in results.values() for k in r]
+    assert len(keys) == 24 and len(set(keys)) == 24
