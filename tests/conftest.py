@@ -67,3 +67,23 @@ def tiny_dataset(tiny_folder, tmp_path):
     out = tmp_path / "tiny"
     build_dataset(out, "tiny", sources, info, ImportOptions(fractions=(0.34, 0.33, 0.33)), progress=False)
     return PreparedDataset.open(out)
+
+
+# ---- fixtures for the data and environment tests (appended) ---------------------------------
+def dataset_bytes(path: Path) -> dict[str, bytes]:
+    """Every file of a prepared dataset, by relative path (to compare imports byte for byte)."""
+    path = Path(path)
+    return {p.relative_to(path).as_posix(): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="session")
+def synth_dataset(tmp_path_factory):
+    """A small synthetic dataset: 3 scenes of 1000 px (12 areas of 500 px), rendered in-process."""
+    from model.data import synth
+    from model.data.dataset import PreparedDataset
+    from model.data.prepare import ImportOptions
+
+    out = tmp_path_factory.mktemp("synth") / "synth"
+    synth.generate(out, seed=3, images=3, size=1000, progress=False, workers=1,
+                   options=ImportOptions(seed=3, fractions=(0.34, 0.33, 0.33)))
+    return PreparedDataset.open(out)

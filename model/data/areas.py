@@ -43,7 +43,7 @@ def area_boxes(width: int, height: int, world_px: int) -> list[tuple[int, int, i
 
 def to_area(crop_hwc_uint8: np.ndarray, p: AreaParams) -> np.ndarray:
     """uint8 HxWx3 crop -> float32 3 x area_px x area_px in [0, 1]."""
-    t = torch.from_numpy(np.ascontiguousarray(crop_hwc_uint8)).permute(2, 0, 1).float().div(255)
+    t = torch.from_numpy(np.array(crop_hwc_uint8, np.uint8)).permute(2, 0, 1).float().div(255)   # a writable copy
     r = F.interpolate(t[None], size=(p.resize_px, p.resize_px), mode="bilinear",
                       align_corners=False, antialias=True)[0]
     b = p.border
@@ -52,7 +52,7 @@ def to_area(crop_hwc_uint8: np.ndarray, p: AreaParams) -> np.ndarray:
 
 def to_area_mask(mask_hw_uint8: np.ndarray, p: AreaParams) -> np.ndarray:
     """uint8 HxW class ids -> uint8 area_px x area_px (nearest neighbour, same crop)."""
-    t = torch.from_numpy(np.ascontiguousarray(mask_hw_uint8))[None, None].float()
+    t = torch.from_numpy(np.array(mask_hw_uint8, np.uint8))[None, None].float()
     r = F.interpolate(t, size=(p.resize_px, p.resize_px), mode="nearest")[0, 0]
     b = p.border
     return r[b:b + p.area_px, b:b + p.area_px].to(torch.uint8).contiguous().numpy()

@@ -218,6 +218,7 @@ def build_dataset(out: Path, name: str, sources: list[SourceImage], info: Source
     partial = out.with_name(f".{out.name}.partial")
     job = {"name": name, "kind": info.kind, "options": asdict(opt), "sources": [s.rel for s in sources],
            "provenance": info.provenance, "code_version": model.__version__}
+    job = json.loads(json.dumps(job, sort_keys=True))   # as it reads back (tuples become lists)
     job_file = partial / "job.json"
     if partial.exists() and (not job_file.exists() or json.loads(job_file.read_text()) != job):
         shutil.rmtree(partial)   # a different import was interrupted here: start afresh

@@ -109,5 +109,6 @@ def ensure_default(path: Path | None = None, progress: bool = True) -> Path:
                            f"move it away or pass another path")
     if progress:
         print(f"generating the default synthetic dataset in {path} (once; about half a minute)", file=sys.stderr)
-    generate(path, progress=progress, overwrite=path.exists())
+    generate(path, seed=DEFAULT_SEED, images=DEFAULT_IMAGES, size=SCENE_PX, progress=progress,
+             overwrite=path.exists())
     return path
