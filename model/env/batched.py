@@ -17,13 +17,14 @@ from model.env.rewards import check_reward, reward
 
 def patch_bank(areas, grid: Grid, fill=BLACK) -> torch.Tensor:
     """[N, n_cells + 1, C, P, P]: each area's patches in row-major cell order, then the fill."""
-    a = torch.as_tensor(np.asarray(areas), dtype=torch.float32)
+    a = areas if isinstance(areas, torch.Tensor) else np.asarray(areas)   # memmaps stay on disk
     N, C = a.shape[:2]
     P = grid.patch
     bank = torch.empty(N, grid.n_cells + 1, C, P, P)
     for i, cell in enumerate(grid.cells()):
         top, left, h, w = grid.box(cell)
-        bank[:, i] = a[:, :, top:top + h, left:left + w]
+        crop = a[:, :, top:top + h, left:left + w]
+        bank[:, i] = crop if isinstance(crop, torch.Tensor) else torch.from_numpy(np.array(crop, np.float32))
     bank[:, -1] = torch.as_tensor(fill, dtype=torch.float32).reshape(-1, 1, 1)[:C]
     return bank
 
