@@ -87,3 +87,24 @@ def synth_dataset(tmp_path_factory):
     synth.generate(out, seed=3, images=3, size=1000, progress=False, workers=1,
                    options=ImportOptions(seed=3, fractions=(0.34, 0.33, 0.33)))
     return PreparedDataset.open(out)
+
+
+@pytest.fixture(scope="session")
+def env_dataset(tmp_path_factory):
+    """Like `tiny_dataset` (4 areas with masks over three splits), built once per session for
+    the many environment tests that only read it."""
+    from model.data import importers
+    from model.data.dataset import PreparedDataset
+    from model.data.prepare import ImportOptions, build_dataset
+
+    root = tmp_path_factory.mktemp("envdata")
+    src, masks = root / "imgs", root / "masks"
+    masks.mkdir(parents=True)
+    for i in range(3):
+        write_image(src / f"img{i}.png", size=(520 + 500 * (i == 0), 510), seed=i)
+        m = (np.random.default_rng(i).random((510, 520 + 500 * (i == 0))) > 0.7).astype(np.uint8) * 255
+        Image.fromarray(m).save(masks / f"img{i}.png")
+    sources, info = importers.folder(src, masks)
+    out = root / "tiny"
+    build_dataset(out, "tiny", sources, info, ImportOptions(fractions=(0.34, 0.33, 0.33)), progress=False)
+    return PreparedDataset.open(out)
