@@ -34,8 +34,8 @@ class BatchedEnv:
 
     def __init__(self, bank: torch.Tensor, grid: Grid, max_moves: int = 10, reward: str = "simple",
                  mask_bank: torch.Tensor | None = None):
-        self.bank, self.grid, self.max_moves = bank, grid, max_moves
-        self.mask_bank = mask_bank
+        self.bank, self.grid, self.max_moves = bank.contiguous(), grid, max_moves
+        self.mask_bank = None if mask_bank is None else mask_bank.contiguous()
         self.reward_name = check_reward(reward)
         self.moves = torch.tensor(ACTIONS, dtype=torch.long)
 
@@ -51,6 +51,7 @@ class BatchedEnv:
         self.done = torch.zeros(B, dtype=torch.bool)
         self.success = torch.zeros(B, dtype=torch.bool)
         self.difficulty = (self.start - self.goal).abs().max(1).values
+        self._flip_groups = None   # episodes by flip code, found on the first gather
 
     def step(self, action: torch.Tensor):
         """Apply one move to every unfinished game. Returns (reward, terminated, truncated, active):
@@ -77,14 +78,23 @@ class BatchedEnv:
         return torch.where(inside, r * g.cols + c, torch.full_like(r, g.n_cells))
 
     def _gather(self, bank: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        p = bank[self.area, idx]
-        h = (self.flip & 1 > 0).view(-1, 1, 1, 1)
-        v = (self.flip & 2 > 0).view(-1, 1, 1, 1)
-        if h.any():
-            p = torch.where(h, p.flip(-1), p)
-        if v.any():
-            p = torch.where(v, p.flip(-2), p)
-        return p
+        # index_select on the rows of a flat view copies whole patches (advanced indexing on the
+        # 5-D bank is an order of magnitude slower); each flip code's episodes are gathered and
+        # mirrored in one pass.
+        N, K = bank.shape[:2]
+        flat = bank.reshape(N * K, -1)
+        rows = self.area * K + idx
+        if self._flip_groups is None:
+            groups = [(torch.nonzero(self.flip == f).squeeze(1), dims)
+                      for f, dims in ((0, ()), (1, (-1,)), (2, (-2,)), (3, (-2, -1)))]
+            self._flip_groups = [(sel, dims) for sel, dims in groups if len(sel)]
+        if len(self._flip_groups) == 1 and not self._flip_groups[0][1]:
+            return torch.index_select(flat, 0, rows).view(-1, *bank.shape[2:])
+        out = torch.empty(len(rows), *bank.shape[2:], dtype=bank.dtype)
+        for sel, dims in self._flip_groups:
+            p = torch.index_select(flat, 0, rows[sel]).view(-1, *bank.shape[2:])
+            out.index_copy_(0, sel, p.flip(dims) if dims else p)
+        return out
 
     def patches(self) -> torch.Tensor:
         return self._gather(self.bank, self.cell_index(self.pos))
