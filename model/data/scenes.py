@@ -509,6 +509,10 @@ def _industrial(sc: _Scene, c, eu, ev, hu, hv):
         colour = _jitter(rng, [(222, 224, 226), (190, 194, 198), (160, 172, 186), (200, 196, 186)][rng.integers(4)], 8)
         _fit_building(sc, p, eu, L, D, rng.uniform(16, 26), colour, "flat")
     sc.sync_busy()
+    for _ in range(int(rng.integers(0, 4))):   # staff parking in the yard
+        p = c + eu * rng.uniform(-hu, hu) * 0.7 + ev * rng.uniform(-hv, hv) * 0.85
+        _parking(sc, p, eu if rng.random() < 0.7 else ev, rng.uniform(30, 80), rng.choice([12.0, 24.0]))
+    sc.sync_busy()
     for _ in range(rng.poisson(4)):
         p = c + eu * rng.uniform(-hu, hu) + ev * rng.uniform(-hv, hv) * 0.95
         if sc.free(_rect(p, eu, 20, 6)):
@@ -558,8 +562,10 @@ def _woods(sc: _Scene, c, eu, ev, hu, hv):
     clearings = [(c + eu * rng.uniform(-hu, hu) + ev * rng.uniform(-hv, hv), rng.uniform(15, 40))
                  for _ in range(rng.poisson(hu * hv / 6000) + 1)]
     for q, r in clearings:
-        _pond(sc, q, r * 0.6) if rng.random() < 0.2 else sc.poly(
-            _rect(q, eu, 2 * r, 1.4 * r), pal["lawn_dry"], VEG, LAWN)
+        if rng.random() < 0.2:
+            _pond(sc, q, r * 0.6)
+        else:
+            sc.poly(_blob(rng, q, r), pal["lawn_dry"], VEG, LAWN)
     if rng.random() < 0.6:
         pts = np.array([c - eu * hu + ev * rng.uniform(-hv, hv), c + ev * rng.uniform(-hv, hv) * 0.5,
                         c + eu * hu + ev * rng.uniform(-hv, hv)])
@@ -614,12 +620,20 @@ def _fields(sc: _Scene, c, eu, ev, hu, hv):
             _tree(sc, p[0], p[1], rng.uniform(4, 7))
 
 
+def _blob(rng, c, r, extra=0.0, rad=None) -> np.ndarray:
+    """An irregular closed outline about radius r (smooth random harmonics)."""
+    ang = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    if rad is None:
+        rad = r * (1 + sum(rng.normal(0, 0.14 / k) * np.cos(k * ang + rng.uniform(0, 6.3)) for k in range(1, 5)))
+    return np.stack([c[0] + (rad + extra) * np.cos(ang), c[1] + (rad + extra) * np.sin(ang)], 1)
+
+
 def _pond(sc: _Scene, c, r):
     rng, pal = sc.rng, sc.pal
     ang = np.linspace(0, 2 * np.pi, 64, endpoint=False)
     rad = r * (1 + sum(rng.normal(0, 0.12 / k) * np.cos(k * ang + rng.uniform(0, 6.3)) for k in range(1, 5)))
-    pts = np.stack([c[0] + rad * np.cos(ang), c[1] + rad * np.sin(ang)], 1)
-    shore = np.stack([c[0] + (rad + 4) * np.cos(ang), c[1] + (rad + 4) * np.sin(ang)], 1)
+    pts = _blob(rng, c, r, rad=rad)
+    shore = _blob(rng, c, r, 4.0, rad=rad)
     sc.poly(shore, pal["shore"], LAND, SAND, busy=True)
     sc.poly(pts, pal["water"], WATER, WATER_M, busy=True)
 
