@@ -67,6 +67,14 @@ def cmd_list(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_screenshot(a: argparse.Namespace) -> int:
+    from app.screenshot import game_screenshot
+
+    out = game_screenshot(Path(a.study), Path(a.out))
+    print(f"wrote {out}")
+    return 0
+
+
 def register_study_commands(sub: argparse._SubParsersAction) -> None:
     chk = sub.add_parser("check", help="validate study definition files against their datasets")
     chk.add_argument("files", nargs="+", help="study definition files (TOML)")
@@ -75,6 +83,11 @@ def register_study_commands(sub: argparse._SubParsersAction) -> None:
     ls = sub.add_parser("list", help="list the study definitions in a folder")
     ls.add_argument("--dir", default=str(STUDIES_DIR), help=f"folder of study files (default {STUDIES_DIR})")
     ls.set_defaults(func=cmd_list)
+
+    sh = sub.add_parser("screenshot", help="retake the game-screen picture shown on the instructions page")
+    sh.add_argument("--study", default=str(STUDIES_DIR / "demo.toml"), help="study to play (default: the demo)")
+    sh.add_argument("--out", default=str(PROJECT_ROOT / "static" / "img" / "game-screen.png"))
+    sh.set_defaults(func=cmd_screenshot)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -87,6 +100,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     p.set_defaults(func=cmd_serve)
 
-    st = sub.add_parser("study", help="study definitions: check, list")
+    st = sub.add_parser("study", help="study definitions: check, list, screenshot")
     ssub = st.add_subparsers(dest="study_cmd", required=True)
     register_study_commands(ssub)

@@ -195,17 +195,17 @@
   }
 
   async function showGame(fresh) {
+    // Load the new patches first, then change the whole screen at once.
+    if (fresh) await loadImage($("goal"), game.goal_image);
+    await loadImage($("current"), game.current_image);
     const seen = seenImages();
+    app.dataset.game = game.status;     // "playing" or "finished": for tests and styles
     $("moves-left").textContent = game.moves_left;
     $("moves-max").textContent = game.max_moves;
     $("offarea").hidden = game.on_area;
     drawRing(seen);
     drawMap(seen);
     phaseLabel();
-    if (fresh) {
-      await loadImage($("goal"), game.goal_image);
-    }
-    await loadImage($("current"), game.current_image);
     if (screen !== "screen-game") show("screen-game");
     shownAt = performance.now();
     if (fresh) {
@@ -253,9 +253,14 @@
     tick = null;
   }
 
+  function setBusy(on) {
+    busy = on;
+    app.dataset.busy = on ? "1" : "0";   // input is ignored while a move is on its way
+  }
+
   async function move(action) {
     if (busy || !game || game.status !== "playing" || screen !== "screen-game") return;
-    busy = true;
+    setBusy(true);
     drawRing(seenImages());
     const body = { step: game.moves_made, action, reaction_ms: Math.round((performance.now() - shownAt) * 10) / 10 };
     try {
@@ -276,7 +281,7 @@
         showResult();
       } else handle(e);
     } finally {
-      busy = false;
+      setBusy(false);
       if (game && screen === "screen-game") drawRing(seenImages());
     }
   }
@@ -316,35 +321,35 @@
   // ---- actions ----------------------------------------------------------------------
   async function newPractice() {
     if (busy) return;
-    busy = true;
+    setBusy(true);
     try {
       game = await api("POST", `/api/s/${study}/practice`, {}, 3);
       session.phase = "practice";
       phaseLabel();
       showReady();
-    } catch (e) { handle(e); } finally { busy = false; }
+    } catch (e) { handle(e); } finally { setBusy(false); }
   }
 
   async function beginScored() {
     if (busy) return;
     const n = app.dataset.scored;
     if (!confirm(`Start the ${n} games that count? There is no more practice after this.`)) return;
-    busy = true;
+    setBusy(true);
     try {
       session = await api("POST", `/api/s/${study}/scored`, {}, 3);
       game = session.current;
       route();
-    } catch (e) { handle(e); } finally { busy = false; }
+    } catch (e) { handle(e); } finally { setBusy(false); }
   }
 
   async function startGame() {
     if (busy || !game) return;
-    busy = true;
+    setBusy(true);
     try {
       game = await api("POST", `/api/games/${game.game}/start`, {}, 3);
       askedTimeout = false;
-    } catch (e) { busy = false; return handle(e); }
-    busy = false;
+    } catch (e) { setBusy(false); return handle(e); }
+    setBusy(false);
     await showGame(true);
   }
 
