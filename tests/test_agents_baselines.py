@@ -232,3 +232,16 @@ def test_local_with_a_mask_channel_reads_the_building_masks(tiny_dataset):
     ctx.building_mask = None
     with pytest.raises(ValueError, match="needs building masks"):
         play(agent, ctx, g, True)
+
+
+def test_all_dir_expands_to_every_offered_agent(ckpts):
+    from model.agents.registry import expand
+
+    specs = expand(["privileged-random", f"all:{ckpts['root']}"])
+    assert [s.split(":")[0] for s in specs] == ["privileged-random", "airloc", "privileged-airloc", "local",
+                                                "privileged-local", "global", "airloc", "privileged-airloc"]
+    names = [a.name for _, a in build_all([s for s in specs if not s.startswith("global")])]
+    assert names == ["privileged-random", "airloc-no-lstm", "privileged-airloc-no-lstm", "local", "privileged-local",
+                     "airloc-original-rgb", "privileged-airloc-original-rgb"]
+    with pytest.raises(FileNotFoundError, match="no folder"):
+        expand([f"all:{ckpts['root']}/nowhere"])

@@ -10,6 +10,7 @@ A spec is `KIND[:CHECKPOINT][=NAME]`:
     global:GLOBAL_CKPT                     one jump to the predicted goal cell
     CHECKPOINT                             the kind follows from the checkpoint's own kind
     privileged:CHECKPOINT                  its privileged variant
+    all:DIR                                every agent the checkpoints under DIR offer (build_all)
 
 `=NAME` sets the name the agent's games are recorded under (default: from the checkpoint).
 Any agent checkpoint works, including one converted from the original release: it is an
@@ -29,6 +30,7 @@ from model.agents.base import Agent
 from model.paths import CHECKPOINTS_DIR, PROJECT_ROOT
 
 PRIVILEGED = "privileged-"
+ALL = "all:"
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
 
 
@@ -194,10 +196,28 @@ def build(spec: AgentSpec | str) -> Agent:
     return agent
 
 
-def build_all(specs: list[str | AgentSpec]) -> list[tuple[AgentSpec, Agent]]:
-    """Build every agent; names must be unique since games are recorded under them."""
-    out, seen = [], {}
+def expand(specs: list[str | AgentSpec]) -> list[str | AgentSpec]:
+    """`all:DIR` stands for every agent the checkpoints under DIR offer (privileged variants too)."""
+    out = []
     for s in specs:
+        if isinstance(s, str) and s.startswith(ALL):
+            d = Path(s[len(ALL):])
+            d = d if d.is_dir() or d.is_absolute() else PROJECT_ROOT / d
+            if not d.is_dir():
+                raise FileNotFoundError(f"agent spec {s!r}: no folder {s[len(ALL):]!r}")
+            found = [x for e in committed_checkpoints(d) for x in e.specs]
+            if not found:
+                raise ValueError(f"agent spec {s!r}: no agent checkpoints under {d}")
+            out += found
+        else:
+            out.append(s)
+    return out
+
+
+def build_all(specs: list[str | AgentSpec]) -> list[tuple[AgentSpec, Agent]]:
+    """Build every agent (after `expand`); names must be unique since games are recorded under them."""
+    out, seen = [], {}
+    for s in expand(specs):
         spec = parse_spec(s) if isinstance(s, str) else s
         agent = build(spec)
         if agent.name in seen:
