@@ -66,23 +66,24 @@ def test_synth_dataset_provenance_and_masks(synth_dataset):
 
 
 def test_synth_patches_are_distinctive_and_neighbours_alike(synth_dataset):
-    """What a learner needs: the 25 patches of an area differ from one another, and neighbouring
-    patches are more alike than distant ones (streets and districts continue)."""
+    """What a learner needs: the 25 patches of an area differ from one another in layout, and
+    neighbouring patches are more alike in colour than distant ones (streets, blocks and
+    districts continue); a ratio of 1 would mean no spatial structure (docs/data.md compares
+    the default synth with Dubai on this measure)."""
     g = synth_dataset.grid
-    bank = patch_bank(np.asarray(synth_dataset.areas), g)[:, :-1]        # [N, 25, 3, 48, 48]
+    bank = patch_bank(np.asarray(synth_dataset.areas), g)[:, :-1].numpy()     # [N, 25, 3, 48, 48]
     n = bank.shape[0]
-    desc = bank.reshape(n, g.n_cells, 3, 4, 12, 4, 12).mean((4, 6)).reshape(n, g.n_cells, -1)  # 4x4 colour layout
-    cells = g.cells()
+    layout = bank.reshape(n, g.n_cells, 3, 4, 12, 4, 12).mean((4, 6)).reshape(n, g.n_cells, -1)
+    colour = bank.mean((3, 4))
+    cheb = np.array([[max(abs(a[0] - b[0]), abs(a[1] - b[1])) for b in g.cells()] for a in g.cells()])
     near, far = [], []
     for a in range(n):
-        d = np.asarray(((desc[a][:, None] - desc[a][None]) ** 2).mean(-1))
-        off = d[~np.eye(g.n_cells, dtype=bool)]
-        assert off.min() > 1e-5            # no two patches of an area are alike
-        for i, ci in enumerate(cells):
-            for j, cj in enumerate(cells):
-                cheb = max(abs(ci[0] - cj[0]), abs(ci[1] - cj[1]))
-                (near if cheb == 1 else far if cheb == 4 else []).append(d[i, j])
-    assert np.mean(near) < 0.8 * np.mean(far)
+        d = ((layout[a][:, None] - layout[a][None]) ** 2).mean(-1)
+        assert d[cheb > 0].min() > 1e-5            # no two patches of an area look alike
+        c = ((colour[a][:, None] - colour[a][None]) ** 2).mean(-1)
+        near.append(c[cheb == 1].mean())
+        far.append(c[cheb == 4].mean())
+    assert np.mean(near) < 0.7 * np.mean(far)
 
 
 def test_generate_is_byte_identical_and_workers_do_not_matter(tmp_path):

@@ -158,6 +158,11 @@ class _Scene:
         self.palms: list[tuple[float, float, float]] = []
         sun = pal["sun"]
         self.sun = np.array([math.cos(sun), math.sin(sun)])
+        self.district = _noise(rng, size // 10 + 1, size // 10 + 1, 30)   # ~300 px neighbourhoods
+
+    def district_at(self, p) -> float:
+        n = self.district.shape[0]
+        return float(self.district[int(np.clip(p[1] / 10, 0, n - 1)), int(np.clip(p[0] / 10, 0, n - 1))])
 
     # drawing in 1x coordinates -------------------------------------------------------------
     # Streets and water are planned first (so blocks know where not to build) but must lie on
@@ -377,8 +382,15 @@ def _fit_building(sc: _Scene, c, axis, length, depth, height, colour, roof, trie
     return False
 
 
-def _roof_colour(sc: _Scene) -> tuple[int, int, int]:
-    return _jitter(sc.rng, sc.pal["roofs"][sc.rng.integers(len(sc.pal["roofs"]))], 10)
+def _roof_colour(sc: _Scene, p=None) -> tuple[int, int, int]:
+    """Roof colours follow districts: mostly the palette entry a smooth field picks at p."""
+    roofs, rng = sc.pal["roofs"], sc.rng
+    if p is None or rng.random() < 0.3:
+        i = int(rng.integers(len(roofs)))
+    else:
+        f = sc.district_at(p)
+        i = int(np.clip((f + 2.0) / 4.0 * len(roofs), 0, len(roofs) - 1))
+    return _jitter(rng, roofs[i], 10)
 
 
 def _tree(sc: _Scene, x, y, r, h=None):
@@ -409,7 +421,8 @@ def _houses(sc: _Scene, c, eu, ev, hu, hv):
         eu, ev, hu, hv = ev, -eu, hv, hu
     arid = pal["arid"]
     sand = _jitter(rng, pal["ground"][2], 6)
-    yard = sand if arid and rng.random() < 0.7 else pal["lawn"]
+    lawn = _jitter(rng, pal["lawn"], 8)
+    yard = sand if arid and rng.random() < 0.7 else lawn
     yard_cls, yard_mat = (LAND, SAND) if yard is sand else (VEG, LAWN)
     _block_ground(sc, _rect(c, eu, 2 * hu, 2 * hv), yard, yard_cls, yard_mat)
     if hv > 95:   # a deep block gets a back lane and a middle row of lots
@@ -418,7 +431,7 @@ def _houses(sc: _Scene, c, eu, ev, hu, hv):
     lot_w = rng.uniform(30, 46)
     depth = min(hv if hv <= 95 else hv / 2 - 4, rng.uniform(55, 75))
     flat_p = 0.6 if arid else 0.12
-    colour_block = _roof_colour(sc) if rng.random() < 0.3 else None   # estates share one roof colour
+    colour_block = _roof_colour(sc, c) if rng.random() < 0.3 else None   # estates share one roof colour
     roof_block = ("flat" if rng.random() < flat_p else "hip" if rng.random() < 0.5 else "gable") \
         if rng.random() < 0.4 else None
     rows = [(side, c + ev * side * hv, side) for side in (-1, 1)]
@@ -440,7 +453,7 @@ def _houses(sc: _Scene, c, eu, ev, hu, hv):
             setback = rng.uniform(5, 12)
             hc = lc + inward * (setback + d / 2) + eu * rng.uniform(-1, 1) * (lw - w) / 4
             roof = roof_block or ("flat" if rng.random() < flat_p else "hip" if rng.random() < 0.45 else "gable")
-            colour = colour_block or _roof_colour(sc)
+            colour = colour_block or _roof_colour(sc, lc)
             ht = rng.uniform(10, 16)
             axis = eu if rng.random() < 0.75 else ev
             side_x = rng.choice([-1, 1])
@@ -480,7 +493,7 @@ def _apartments(sc: _Scene, c, eu, ev, hu, hv):
     D = rng.uniform(22, 36)
     pitch = D + rng.uniform(30, 50)
     n_rows = max(1, int((2 * hv - 10) // pitch))
-    colour = _roof_colour(sc)
+    colour = _roof_colour(sc, c)
     for r in range(n_rows):
         rc = c + ev * (-hv + 5 + pitch * (r + 0.5) + (2 * hv - 10 - pitch * n_rows) / 2)
         _parking(sc, rc + ev * (D / 2 + 12), eu, 2 * hu * rng.uniform(0.5, 0.9), 12)
@@ -643,15 +656,16 @@ FILLERS = {"houses": _houses, "apartments": _apartments, "industrial": _industri
 
 
 def _land_use(rng, urban: float, green: float, arid: bool) -> str:
+    """Land use of a block from the smooth zoning fields at its centre (a little chance on top),
+    so that neighbouring blocks tend to share it and districts span several areas."""
+    urban += rng.normal(0, 0.15)
     if urban > 0.9:
-        return "apartments" if rng.random() < 0.65 else "industrial"
+        return "industrial" if green < -0.5 else "apartments"
     if urban > -0.2:
-        if green > 1.0:
-            return "park"
-        return "houses" if rng.random() < 0.9 else "apartments"
+        return "park" if green > 1.1 else "houses"
     if urban > -0.7:
-        return "park" if green > 0.6 else ("houses" if rng.random() < 0.6 else "fields")
-    if not arid and green > 0.2:
+        return "park" if green > 0.5 else "houses" if green > -0.3 else "fields"
+    if not arid and green > 0.0:
         return "woods"
     return "fields"
 
@@ -664,8 +678,8 @@ def render_scene(seed: int, index: int, size: int = SCENE_PX) -> tuple[np.ndarra
     sc = _Scene(size, rng, pal)
     S = size
     Z = S // 10 + 1   # zoning fields at 10 px resolution: only sampled at points
-    urban = _fbm(rng, Z, Z, (70, 25), (1.0, 0.35)) + rng.uniform(-0.4, 0.6)
-    green = _fbm(rng, Z, Z, (35, 12), (1.0, 0.4))
+    urban = _fbm(rng, Z, Z, (90, 30), (1.0, 0.3)) + rng.uniform(-0.4, 0.6)
+    green = _fbm(rng, Z, Z, (60, 20), (1.0, 0.3))
 
     def field_at(f, p):
         x, y = int(np.clip(p[0] / 10, 0, Z - 1)), int(np.clip(p[1] / 10, 0, Z - 1))
@@ -900,6 +914,14 @@ def _finish(sc: _Scene, urban: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     sh = Image.fromarray(shadow.astype(np.uint8) * 255).resize((S, S), Image.BILINEAR).filter(ImageFilter.GaussianBlur(0.7))
     sh = (np.asarray(sh, np.float32) / 255)[..., None]
     rgb *= 1 - sh * (1 - np.array([0.40, 0.44, 0.54], np.float32))
+
+    # large-scale tone: brightness and colour cast drift slowly over the scene (terrain, sensor)
+    q = S // 8 + 1
+    drift = [np.asarray(Image.fromarray(1 + a * _noise(rng, q, q, 50), "F").resize((S, S), Image.BILINEAR))
+             for a in (0.05, 0.05, 0.05)]
+    tone = 1 + 0.07 * _noise(rng, q, q, 60)
+    tone = np.asarray(Image.fromarray(tone.astype(np.float32), "F").resize((S, S), Image.BILINEAR))
+    rgb *= np.stack(drift, -1) * tone[..., None]
 
     # the camera: haze, exposure and white balance, muted colours, a touch of blur, sensor noise
     ha = pal["haze_amount"]
