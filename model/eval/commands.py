@@ -95,7 +95,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="run agents on a dataset's fixed game lists; tables, JSON, trajectories",
                        description="Run agents on the fixed evaluation games of a prepared dataset split. "
                                    "Agent specs: privileged-random, local:EMBEDDER, privileged-local:EMBEDDER, "
-                                   "airloc:AGENT, privileged-airloc:AGENT, global:GLOBAL, or a checkpoint path; "
+                                   "airloc:AGENT, privileged-airloc:AGENT, global:GLOBAL, a checkpoint path, or all:DIR; "
                                    "add =NAME to name one. Runs already in --out are skipped.")
     p.add_argument("dataset", nargs="?", help="prepared dataset (name under datasets/ or path)")
     p.add_argument("--split", default="test", help="which split's fixed games (default test)")
