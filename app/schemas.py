@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, field
 from model.env.grid import ACTION_NAMES, N_ACTIONS
 
 EVENT_KINDS = ("page_load", "reload", "focus_lost", "focus_back", "hidden", "visible", "unload",
-               "game_shown", "result_shown", "clock_ran_out")
+               "game_shown", "result_shown")
 
 
 class _In(BaseModel):

@@ -28,8 +28,6 @@ class Settings(BaseSettings):
     max_body_bytes: int = 16_384
     # Set when served over HTTPS, so the participant cookie is never sent in clear.
     cookie_secure: bool = False
-    # Generate the embedded default dataset when a study names it and it is absent.
-    prepare_default_data: bool = True
 
     @field_validator("studies")
     @classmethod

@@ -490,3 +490,18 @@ def test_starting_a_game_out_of_turn_is_refused(web):
         later = db.scalars(select(m.Play).order_by(m.Play.ordinal.desc())).first().token
     r = c.post(f"/api/games/{later}/start")
     assert r.status_code == 409 and r.json()["error"] == "not_next"
+
+
+def test_closed_study_takes_no_one_new_but_lets_participants_finish(web):
+    c = web.client()
+    join(c)
+    with web.db() as db:
+        db.get(m.Study, "t").is_open = False
+        db.commit()
+    r = web.client().get("/s/t?participant=newcomer")
+    assert "This study is closed" in r.text and "consent-accept" not in r.text
+    r = web.client().post("/s/t/consent", data={"decision": "accept", "participant": "newcomer"})
+    assert "This study is closed" in r.text
+    assert c.get("/s/t", follow_redirects=False).headers["location"] == "/s/t/instructions"
+    assert c.post("/api/s/t/practice").status_code == 200
+    assert web.count(m.Participant) == 1
