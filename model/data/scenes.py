@@ -166,7 +166,8 @@ class _Scene:
 
     # drawing in 1x coordinates -------------------------------------------------------------
     # Streets and water are planned first (so blocks know where not to build) but must lie on
-    # top of the block grounds: their drawing calls are recorded and replayed after the blocks.
+    # top of the block grounds: while recording, calls only mark the busy map and are drawn when
+    # replayed after the blocks.
     recording: list | None = None
 
     def replay(self, ops):
@@ -177,37 +178,41 @@ class _Scene:
     def ellipse(self, c, r, colour, cls, mat, busy=False, busy_margin=0.0):
         if self.recording is not None:
             self.recording.append(("ellipse", (c, r, colour, cls, mat), {}))
-        box = [(c[0] - r) * SS, (c[1] - r) * SS, (c[0] + r) * SS, (c[1] + r) * SS]
-        self.d_rgba.ellipse(box, fill=(*colour, 255))
-        self.d_cls.ellipse(box, fill=cls)
-        self.d_mat.ellipse(box, fill=mat)
+        else:
+            box = [(c[0] - r) * SS, (c[1] - r) * SS, (c[0] + r) * SS, (c[1] + r) * SS]
+            self.d_rgba.ellipse(box, fill=(*colour, 255))
+            self.d_cls.ellipse(box, fill=cls)
+            self.d_mat.ellipse(box, fill=mat)
         if busy:
             m = r + busy_margin
             self.d_busy.ellipse([c[0] - m, c[1] - m, c[0] + m, c[1] + m], fill=1)
             self._busy_dirty = True
 
     def poly(self, pts, colour, cls, mat, height=None, busy=False, outline=None):
+        if busy:
+            self.mark_busy(pts)
         if self.recording is not None:
             self.recording.append(("poly", (pts, colour, cls, mat), {"height": height, "outline": outline}))
+            return
         p = [(float(x) * SS, float(y) * SS) for x, y in pts]
         self.d_rgba.polygon(p, fill=(*colour, 255), outline=None if outline is None else (*outline, 255))
         self.d_cls.polygon(p, fill=cls)
         self.d_mat.polygon(p, fill=mat)
         if height is not None:
             self.d_h.polygon([(float(x), float(y)) for x, y in pts], fill=float(height))
-        if busy:
-            self.mark_busy(pts)
 
     def line(self, pts, width, colour, cls=None, mat=None, busy=False):
         if self.recording is not None:
             self.recording.append(("line", (pts, width, colour, cls, mat), {}))
-        p = [(float(x) * SS, float(y) * SS) for x, y in pts]
-        w = max(1, int(round(width * SS)))
-        self.d_rgba.line(p, fill=(*colour, 255), width=w, joint="curve")
-        if cls is not None:
-            self.d_cls.line(p, fill=cls, width=w, joint="curve")
-        if mat is not None:
-            self.d_mat.line(p, fill=mat, width=w, joint="curve")
+        else:
+            p = [(float(x) * SS, float(y) * SS) for x, y in pts]
+            w = max(1, int(round(width * SS)))
+            joint = "curve" if len(p) > 2 else None
+            self.d_rgba.line(p, fill=(*colour, 255), width=w, joint=joint)
+            if cls is not None:
+                self.d_cls.line(p, fill=cls, width=w, joint=joint)
+            if mat is not None:
+                self.d_mat.line(p, fill=mat, width=w, joint=joint)
         if busy:
             self.d_busy.line([(float(x), float(y)) for x, y in pts], fill=1, width=max(1, int(round(width))),
                              joint="curve")
