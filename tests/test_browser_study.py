@@ -15,10 +15,12 @@ from app import models as m
 from app.main import create_app
 from app.settings import Settings
 from app.testing import build_test_dataset, running_server, study_toml
+from model.env.grid import move
 
 CHROMIUM = Path("/usr/bin/chromium")
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
 BROWSER_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking"]
+KEYS = {"w": 0, "e": 1, "d": 2, "c": 3, "x": 4, "z": 5, "a": 6, "q": 7}
 
 pytestmark = [
     pytest.mark.browser,
@@ -68,6 +70,15 @@ def one_move(page, do) -> bool:
         shot(page, "zz-failed-move")
         raise
     return page.get_attribute("#app", "data-game") == "playing"
+
+
+def key_off_goal(app, external_id: str) -> str:
+    """A key whose move does not reach the goal of the running game (asked of the server)."""
+    with app.state.sessions() as db:
+        play = db.scalar(select(m.Play).where(m.Play.actor == external_id, m.Play.status == m.STARTED))
+        pos = (play.moves[-1].to_row, play.moves[-1].to_col) if play.moves else (play.game.start_row, play.game.start_col)
+        goal = (play.game.goal_row, play.game.goal_col)
+    return next(k for k, a in KEYS.items() if move(pos, a) != goal)
 
 
 def wait_result(page):
@@ -124,11 +135,12 @@ def test_study_in_the_browser(server, browser):
     assert page.inner_text("#ready-title") == "Game 1 of 2"
     page.keyboard.press("Space")
     page.locator("#screen-game").wait_for(state="visible")
-    keys = iter("dxcaqwezxdc")
+    keys = iter("caqwezxdcqe")
     pressed = 0
-    for _ in range(2):
+    for _ in range(2):     # two moves that keep the game going, then a reload
         pressed += 1
-        assert one_move(page, lambda: page.keyboard.press(next(keys))), "game ended too early for this test"
+        key = key_off_goal(app, "browser1")
+        assert one_move(page, lambda: page.keyboard.press(key))
     before = (moves_left(page), page.locator(".mc.seen").count())
     page.wait_for_timeout(1100)     # the clock runs on while the page reloads
     page.reload()

@@ -78,6 +78,14 @@ def move_req(c: TestClient, token: str, step: int, action: int, reaction_ms=350.
     return c.post(f"/api/games/{token}/moves", json={"step": step, "action": action, "reaction_ms": reaction_ms})
 
 
+def away(web: Web, token: str) -> int:
+    """An action that moves away from the goal (the game surely goes on)."""
+    row = web.play_row(token)
+    pos = (row.moves[-1].to_row, row.moves[-1].to_col) if row.moves else (row.game.start_row, row.game.start_col)
+    goal = (row.game.goal_row, row.game.goal_col)
+    return max(range(8), key=lambda a: chebyshev(move(pos, a), goal))
+
+
 def play_to_goal(web: Web, c: TestClient, token: str) -> dict:
     row = web.play_row(token)
     goal = (row.game.goal_row, row.game.goal_col)
@@ -248,7 +256,7 @@ def test_refresh_resumes_same_state_and_clock(web):
     tok = started_practice(web, c)
     g = c.get(f"/api/games/{tok}").json()
     for step in range(2):
-        g = move_req(c, tok, step, (step * 3) % 8).json()
+        g = move_req(c, tok, step, away(web, tok)).json()
     web.clock.advance(20)
     cur = c.get("/api/s/t/session").json()["current"]   # what a reloaded page asks first
     assert cur["game"] == tok and cur["status"] == "playing"
@@ -260,7 +268,8 @@ def test_refresh_resumes_same_state_and_clock(web):
 def test_move_after_deadline_is_refused_and_game_times_out(web):
     c = web.client()
     tok = started_practice(web, c)
-    move_req(c, tok, 0, 2)
+    first = away(web, tok)
+    move_req(c, tok, 0, first)
     web.clock.advance(60.0)   # exactly at the deadline: too late
     r = move_req(c, tok, 1, 2)
     assert r.status_code == 409 and r.json()["error"] == "time_up" and "after the deadline" in r.json()["detail"]
@@ -268,7 +277,7 @@ def test_move_after_deadline_is_refused_and_game_times_out(web):
     assert row.outcome == "timeout" and row.status == "finished" and len(row.moves) == 1
     r = move_req(c, tok, 1, 2)
     assert r.status_code == 409 and r.json()["error"] == "game_over"
-    assert move_req(c, tok, 0, 2).json()["repeated"] is True       # the stored move is still answered
+    assert move_req(c, tok, 0, first).json()["repeated"] is True   # the stored move is still answered
 
 
 def test_client_clock_running_out_early_does_not_end_the_game(web):
@@ -378,8 +387,11 @@ def snapshot(web: Web) -> tuple:
 def test_bad_moves_change_nothing(web, body, status, code, says):
     c = web.client()
     tok = started_practice(web, c)
-    assert move_req(c, tok, 0, 2).status_code == 200
+    first = away(web, tok)
+    assert move_req(c, tok, 0, first).status_code == 200
     web.clock.advance(1)
+    if code == "step_taken":
+        body = {**body, "action": (first + 1) % 8}
     before = snapshot(web)
     r = c.post(f"/api/games/{tok}/moves", json=body)
     assert r.status_code == status, r.text
