@@ -203,6 +203,7 @@
     $("moves-left").textContent = game.moves_left;
     $("moves-max").textContent = game.max_moves;
     $("offarea").hidden = game.on_area;
+    $("current").parentElement.classList.toggle("reached", game.outcome === "success");
     drawRing(seen);
     drawMap(seen);
     phaseLabel();
