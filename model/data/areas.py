@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 import torch.nn.functional as F
+from scipy import ndimage
 
 from model.env.grid import Grid
 
@@ -59,14 +60,20 @@ def to_area_mask(mask_hw_uint8: np.ndarray, p: AreaParams) -> np.ndarray:
 
 
 def nodata_map(crop_hwc_uint8: np.ndarray) -> np.ndarray:
-    """Pixels that are padding rather than scenery: exactly white or exactly black in all bands.
+    """Pixels that are padding rather than scenery: inside a 5x5 block that is all exactly white
+    or all exactly black in every band.
 
-    Padding in the Massachusetts tiles is exact (255, 255, 255); saturated roofs in JPEG imagery
-    are near-white but rarely exact over large regions, and the per-patch rule below only drops
-    an area when a whole patch is mostly such pixels.
+    Padding (the edges of some Massachusetts tiles) is large uniform regions of exact
+    (255, 255, 255) or (0, 0, 0). Saturated scenery (white roofs, over-exposed sand in the Dubai
+    JPEGs) has exact-white pixels too, but scattered among near-white ones; the 5x5 erosion
+    discounts those, and the per-patch rule below only drops an area when a patch is mostly
+    padding.
     """
     r, g, b = crop_hwc_uint8[..., 0], crop_hwc_uint8[..., 1], crop_hwc_uint8[..., 2]
-    return ((r == 255) & (g == 255) & (b == 255)) | ((r == 0) & (g == 0) & (b == 0))
+    block = np.ones((5, 5), bool)
+    white = ndimage.binary_erosion((r == 255) & (g == 255) & (b == 255), block)
+    black = ndimage.binary_erosion((r == 0) & (g == 0) & (b == 0), block)
+    return white | black
 
 
 def pure_white_count(crop_hwc_uint8: np.ndarray) -> int:

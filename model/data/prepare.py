@@ -316,8 +316,8 @@ def _assemble(partial: Path, out: Path, name: str, sources: list[SourceImage], i
         "building_class": info.building_class,
         "has_masks": has_masks,
         "filter": {"rule": f"drop an area if any {grid.rows}x{grid.cols} grid patch has more than "
-                           f"{opt.max_nodata_per_patch:.0%} no-data pixels (exactly white or exactly black "
-                           f"in all bands)",
+                           f"{opt.max_nodata_per_patch:.0%} no-data pixels (inside 5x5 blocks of exact white "
+                           f"or exact black)",
                    "considered": considered, "dropped": dropped, "kept": n,
                    # for comparison: areas the original code's rule (>= 100 pure-white px) would drop
                    "original_rule_drops": sum(a["pure_white_px"] >= ORIGINAL_RULE_WHITE_PX
