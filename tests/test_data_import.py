@@ -326,7 +326,7 @@ def test_nodata_rule_drops_padding_but_keeps_bright_roofs(tmp_path):
     # a tile with white padding over its right part (like some Massachusetts tiles) and black
     # padding at the bottom of a second one
     a = rng.integers(30, 220, (1000, 1500, 3), dtype=np.uint8)
-    a[:, 1200:] = 255          # area x1000: 200 of 500 columns white -> its right patch column is all padding
+    a[:, 1200:] = 255          # areas x1000: their right 300 of 500 columns white -> dropped
     a[:, 640:670] = 255        # area x500: a 30 px white strip (no patch over half white) -> kept
     a[700:, :500] = 0          # area x0_y500: bottom 300 rows black -> dropped
     Image.fromarray(a).save(src / "padded.png")
