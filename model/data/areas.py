@@ -70,10 +70,11 @@ def nodata_map(crop_hwc_uint8: np.ndarray) -> np.ndarray:
     padding.
     """
     r, g, b = crop_hwc_uint8[..., 0], crop_hwc_uint8[..., 1], crop_hwc_uint8[..., 2]
-    block = np.ones((5, 5), bool)
-    white = ndimage.binary_erosion((r == 255) & (g == 255) & (b == 255), block)
-    black = ndimage.binary_erosion((r == 0) & (g == 0) & (b == 0), block)
-    return white | black
+    white = (r == 255) & (g == 255) & (b == 255)
+    black = (r == 0) & (g == 0) & (b == 0)
+    # binary erosion by a 5x5 square, as a separable minimum filter (same result, faster)
+    erode = lambda m: ndimage.minimum_filter(m.view(np.uint8), size=5, mode="constant", cval=0).view(bool)  # noqa: E731
+    return erode(white) | erode(black)
 
 
 def pure_white_count(crop_hwc_uint8: np.ndarray) -> int:

@@ -16,11 +16,13 @@ import os
 import random
 import shutil
 import sys
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import torch
 from PIL import Image, UnidentifiedImageError
 from tqdm import tqdm
 
@@ -186,6 +188,19 @@ def _cut_source(src: SourceImage, info: SourceInfo, opt: ImportOptions) -> dict:
             "size_wh": [img.shape[1], img.shape[0]], "world_px": ap.world_px, **hashes}
 
 
+@contextmanager
+def _one_torch_thread():
+    """Areas are small tensors: one thread is about as fast as two on an idle machine and about
+    3x faster on a busy one (OpenMP threads waiting for each other; measured on the Dubai import).
+    The results are bit-identical either way."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
 def _assign_splits(sources: list[SourceImage], opt: ImportOptions) -> list[str]:
     if opt.single_split:
         return [opt.single_split] * len(sources)
@@ -227,17 +242,8 @@ def build_dataset(out: Path, name: str, sources: list[SourceImage], info: Source
 
     try:
         bar = tqdm(sources, desc=f"import {name}", unit="image", disable=not progress, file=sys.stderr)
-        for i, src in enumerate(bar):
-            part = partial / "parts" / f"{i:05d}.npz"
-            if part.exists():
-                continue   # done before an interruption
-            r = _cut_source(src, info, opt)
-            tmp = part.with_suffix(".tmp.npz")
-            np.savez(tmp, areas=np.stack(r["areas"]) if r["areas"] else np.zeros((0, 3, opt.area_px, opt.area_px), np.float32),
-                     masks=np.stack(r["masks"]) if r["masks"] else np.zeros((0, opt.area_px, opt.area_px), np.uint8),
-                     meta=np.array(json.dumps({k: r[k] for k in ("meta", "dropped", "size_wh", "world_px",
-                                                                         "source_sha256", "mask_sha256")})))
-            os.replace(tmp, part)
+        with _one_torch_thread():
+            _cut_all(bar, partial, info, opt)
         _assemble(partial, out, name, sources, info, opt)
     except KeyboardInterrupt:
         print(f"\ninterrupted: run the same command again to resume from {partial}", file=sys.stderr)
@@ -246,6 +252,21 @@ def build_dataset(out: Path, name: str, sources: list[SourceImage], info: Source
         shutil.rmtree(partial, ignore_errors=True)
         raise
     return out
+
+
+def _cut_all(sources, partial: Path, info: SourceInfo, opt: ImportOptions) -> None:
+    """One part file per source image; parts written before an interruption are kept."""
+    for i, src in enumerate(sources):
+        part = partial / "parts" / f"{i:05d}.npz"
+        if part.exists():
+            continue   # done before an interruption
+        r = _cut_source(src, info, opt)
+        tmp = part.with_suffix(".tmp.npz")
+        np.savez(tmp, areas=np.stack(r["areas"]) if r["areas"] else np.zeros((0, 3, opt.area_px, opt.area_px), np.float32),
+                 masks=np.stack(r["masks"]) if r["masks"] else np.zeros((0, opt.area_px, opt.area_px), np.uint8),
+                 meta=np.array(json.dumps({k: r[k] for k in ("meta", "dropped", "size_wh", "world_px",
+                                                             "source_sha256", "mask_sha256")})))
+        os.replace(tmp, part)
 
 
 def _assemble(partial: Path, out: Path, name: str, sources: list[SourceImage], info: SourceInfo,
