@@ -7,12 +7,32 @@ one fill patch, so a step is index arithmetic; the pixels are only gathered when
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import torch
 
 from model.env.grid import ACTIONS, Grid
 from model.env.patches import BLACK
 from model.env.rewards import check_reward, reward
+
+
+def _one_thread(fn):
+    """Run on one torch thread: these are small, memory-bound ops, and on a busy machine two
+    OpenMP threads waiting for each other make them 10-100x slower (see
+    benchmarks/env_throughput.py). Switching costs well under a microsecond; the caller's
+    thread count is restored."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        n = torch.get_num_threads()
+        if n == 1:
+            return fn(*args, **kwargs)
+        torch.set_num_threads(1)
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            torch.set_num_threads(n)
+    return wrapper
 
 
 def patch_bank(areas, grid: Grid, fill=BLACK) -> torch.Tensor:
@@ -39,6 +59,7 @@ class BatchedEnv:
         self.reward_name = check_reward(reward)
         self.moves = torch.tensor(ACTIONS, dtype=torch.long)
 
+    @_one_thread
     def reset(self, area: torch.Tensor, start: torch.Tensor, goal: torch.Tensor,
               flip: torch.Tensor | None = None) -> None:
         self.area = area.long()
@@ -53,6 +74,7 @@ class BatchedEnv:
         self.difficulty = (self.start - self.goal).abs().max(1).values
         self._flip_groups = None   # episodes by flip code, found on the first gather
 
+    @_one_thread
     def step(self, action: torch.Tensor):
         """Apply one move to every unfinished game. Returns (reward, terminated, truncated, active):
         `active` says which games moved; finished games stay as they are and get reward 0."""
@@ -96,12 +118,15 @@ class BatchedEnv:
             out.index_copy_(0, sel, p.flip(dims) if dims else p)
         return out
 
+    @_one_thread
     def patches(self) -> torch.Tensor:
         return self._gather(self.bank, self.cell_index(self.pos))
 
+    @_one_thread
     def goal_patches(self) -> torch.Tensor:
         return self._gather(self.bank, self.cell_index(self.goal))
 
+    @_one_thread
     def mask_patches(self) -> tuple[torch.Tensor, torch.Tensor]:
         if self.mask_bank is None:
             raise ValueError("this environment was built without building masks")
