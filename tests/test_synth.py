@@ -138,3 +138,13 @@ def test_synth_takes_import_options(tmp_path):
                          options=ImportOptions(world=250, units="m", single_split="test"))
     ds = PreparedDataset.open(out)
     assert len(ds.split_indices("test")) == 4 and ds.manifest["sources"][0]["world_px"] == 500
+
+
+def test_ensure_default_notes_an_older_generator(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(synth, "DEFAULT_IMAGES", 1)
+    monkeypatch.setattr(synth, "SCENE_PX", 500)
+    path = synth.ensure_default(tmp_path / "s", progress=False)
+    monkeypatch.setattr(synth, "GENERATOR_VERSION", "0")
+    capsys.readouterr()
+    assert synth.ensure_default(path, progress=True) == path
+    assert "was made by scene generator v" in capsys.readouterr().err

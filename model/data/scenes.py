@@ -26,7 +26,7 @@ import numpy as np
 from PIL import Image, ImageDraw, ImageEnhance, ImageFilter
 from scipy import ndimage
 
-GENERATOR_VERSION = "1"   # bump whenever the pixels a seed gives change
+GENERATOR_VERSION = "2"   # bump whenever the pixels a seed gives change
 METRES_PER_PX = 0.5
 SCENE_PX = 1500
 SS = 2                    # supersampling factor for anti-aliased shapes

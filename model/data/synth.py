@@ -9,6 +9,7 @@ generator version. Scenes render in worker processes (one per core) ahead of the
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 import os
 import sys
@@ -103,6 +104,10 @@ def ensure_default(path: Path | None = None, progress: bool = True) -> Path:
     """The default synthetic dataset (datasets_dir()/"synth" unless given), generated first if absent."""
     path = Path(path) if path is not None else datasets_dir() / "synth"
     if (path / "manifest.json").is_file():
+        source = json.loads((path / "manifest.json").read_text()).get("source", {})
+        if progress and source.get("kind") == "synth" and source.get("generator_version") != GENERATOR_VERSION:
+            print(f"note: {path} was made by scene generator v{source.get('generator_version')}, this is "
+                  f"v{GENERATOR_VERSION}; `airloc data synth --overwrite` regenerates it", file=sys.stderr)
         return path
     if path.exists() and any(path.iterdir()):
         raise ImportFailed(f"{path} exists but is not a prepared dataset (no manifest.json); "
