@@ -14,7 +14,7 @@ patches are consistent, while per-building colours, lots, trees and cars make ev
 locally distinctive. Everything is drawn from one `numpy.random.Generator` seeded by
 (seed, scene index), so a seed gives the same pixels every time.
 
-This module needs only numpy, scipy and Pillow (no torch), so worker processes start fast.
+This module needs only numpy and Pillow (no torch), so worker processes start fast.
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ import math
 
 import numpy as np
 from PIL import Image, ImageDraw, ImageEnhance, ImageFilter
-from scipy import ndimage
 
 GENERATOR_VERSION = "2"   # bump whenever the pixels a seed gives change
 METRES_PER_PX = 0.5
@@ -304,11 +303,6 @@ def _car(sc: _Scene, c, d):
     sc.poly(body, colour, ROAD, CAR, height=3.0)
     sc.poly(_rect(c + d * L * 0.05, d, L * 0.45, W * 0.75), _shade(colour, 0.55), ROAD, CAR)
     sc.poly(_rect(c + d * L * 0.0, d, L * 0.28, W * 0.7), _shade(colour, 1.05), ROAD, CAR)
-
-
-def _road(sc: _Scene, pts: np.ndarray, width: float, main: bool, kerb: float, skip=None):
-    """Kerbs/sidewalks are drawn by the caller first for all roads; this draws asphalt."""
-    sc.line(pts, width, sc.pal["asphalt"], ROAD, ASPHALT, busy=True)
 
 
 def _road_markings(sc: _Scene, pts, width, main, skip=None):
@@ -767,7 +761,7 @@ def render_scene(seed: int, index: int, size: int = SCENE_PX) -> tuple[np.ndarra
         else:
             sc.line(pts, w + 3, _shade(pal["asphalt"], 1.35), ROAD, SAND, busy=True)
     for pts, w, main in roads:
-        _road(sc, pts, w, main, kerb)
+        sc.line(pts, w, pal["asphalt"], ROAD, ASPHALT, busy=True)
     sc.sync_busy()
 
     def crossing_skip(along_v, pos):
@@ -815,7 +809,7 @@ def render_scene(seed: int, index: int, size: int = SCENE_PX) -> tuple[np.ndarra
             FILLERS[use](sc, c, eu, ev, hu, hv)
             sc.sync_busy()
     sc.replay(streets)
-    return _finish(sc, urban)
+    return _finish(sc)
 
 
 @functools.lru_cache(maxsize=512)
@@ -853,7 +847,7 @@ def _stamp(dst_crown, dst_top, stamp, x, y, base):
     np.maximum(dst_top[cy0:cy1, cx0:cx1], (st + base) * (st > 0), out=dst_top[cy0:cy1, cx0:cx1])
 
 
-def _finish(sc: _Scene, urban: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _finish(sc: _Scene) -> tuple[np.ndarray, np.ndarray]:
     rng, pal, S = sc.rng, sc.pal, sc.size
     # ground under everything: a blend of the scene's ground colours by smooth noise (its
     # features are >= 25 px, so it is made at quarter resolution and scaled up)
