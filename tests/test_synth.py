@@ -148,3 +148,27 @@ def test_ensure_default_notes_an_older_generator(tmp_path, monkeypatch, capsys):
     capsys.readouterr()
     assert synth.ensure_default(path, progress=True) == path
     assert "was made by scene generator v" in capsys.readouterr().err
+
+
+def test_interrupted_synth_resumes_to_identical_output(tmp_path, monkeypatch):
+    from model.data import prepare
+
+    clean = synth.generate(tmp_path / "clean" / "s", seed=4, images=3, size=500, progress=False, workers=1)
+    real, calls = prepare._cut_source, []
+
+    def interrupt_third(src, *a, **k):
+        calls.append(src.rel)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(src, *a, **k)
+
+    out = tmp_path / "resumed" / "s"
+    monkeypatch.setattr(prepare, "_cut_source", interrupt_third)
+    with pytest.raises(KeyboardInterrupt):
+        synth.generate(out, seed=4, images=3, size=500, progress=False, workers=2)
+    assert not out.exists()
+    calls.clear()
+    monkeypatch.setattr(prepare, "_cut_source", lambda src, *a, **k: (calls.append(src.rel), real(src, *a, **k))[1])
+    synth.generate(out, seed=4, images=3, size=500, progress=False, workers=2)
+    assert calls == ["scene-002"]                 # only the scene not cut before the interruption
+    assert dataset_bytes(out) == dataset_bytes(clean)
