@@ -25,7 +25,7 @@ import math
 import numpy as np
 from PIL import Image, ImageDraw, ImageEnhance, ImageFilter
 
-GENERATOR_VERSION = "2"   # bump whenever the pixels a seed gives change
+GENERATOR_VERSION = "3"   # bump whenever the pixels a seed gives change
 METRES_PER_PX = 0.5
 SCENE_PX = 1500
 SS = 2                    # supersampling factor for anti-aliased shapes
@@ -94,7 +94,7 @@ def _edge_point(rng, size, side) -> np.ndarray:
 
 def _palette(rng: np.random.Generator) -> dict:
     """Colours of one scene: a point between arid (t = 0) and temperate (t = 1), jittered."""
-    t = float(rng.choice([rng.uniform(0.0, 0.35), rng.uniform(0.65, 1.0)]))
+    t = float(rng.choice([rng.uniform(0.0, 0.2), rng.uniform(0.75, 1.0)]))
 
     def mix(a, b, j=8.0):
         return _jitter(rng, (1 - t) * np.array(a) + t * np.array(b), j)
@@ -748,9 +748,12 @@ def render_scene(seed: int, index: int, size: int = SCENE_PX) -> tuple[np.ndarra
     # curved arterials
     curves = []
     for _ in range(rng.choice([0, 1, 1, 2])):
+        # gentle S-curves: control points along the chord, pushed sideways by at most 12% of it
         side = int(rng.integers(4))
-        pts = np.array([_edge_point(rng, S, side), rng.uniform(0.2, 0.8, 2) * S, rng.uniform(0.2, 0.8, 2) * S,
-                        _edge_point(rng, S, (side + rng.choice([1, 2, 3])) % 4)])
+        a, b = _edge_point(rng, S, side), _edge_point(rng, S, (side + rng.choice([1, 2, 2, 3])) % 4)
+        chord = b - a
+        perp = np.array([-chord[1], chord[0]])
+        pts = np.array([a] + [a + chord * f + perp * rng.uniform(-0.12, 0.12) for f in (1 / 3, 2 / 3)] + [b])
         curves.append((_catmull_rom(pts, 4), rng.uniform(22, 30), True))
 
     roads = [(s[0], s[1], s[2]) for s in segments] + curves
@@ -917,7 +920,7 @@ def _finish(sc: _Scene) -> tuple[np.ndarray, np.ndarray]:
     # large-scale tone: brightness and colour cast drift slowly over the scene (terrain, sensor)
     q = S // 8 + 1
     drift = [np.asarray(Image.fromarray(1 + a * _noise(rng, q, q, 50), "F").resize((S, S), Image.BILINEAR))
-             for a in (0.05, 0.05, 0.05)]
+             for a in (0.03, 0.03, 0.03)]
     tone = 1 + 0.07 * _noise(rng, q, q, 60)
     tone = np.asarray(Image.fromarray(tone.astype(np.float32), "F").resize((S, S), Image.BILINEAR))
     rgb *= np.stack(drift, -1) * tone[..., None]
