@@ -16,7 +16,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 from sqlalchemy.types import TypeDecorator
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 class SchemaError(RuntimeError):
@@ -77,8 +77,19 @@ def session_factory(engine: Engine) -> sessionmaker[Session]:
 
 
 Migration = Callable[[Connection], None]
+
+
+def _v2_researcher_tools(conn: Connection) -> None:
+    """Version 2 (issue 5): agents, researcher logins and sessions; one stored game per agent and game."""
+    from app import models as m
+
+    for name in m.NEW_IN_V2:
+        Base.metadata.tables[name].create(conn)
+    next(i for i in m.Play.__table__.indexes if i.name == "ux_plays_agent_game").create(conn)
+
+
 # MIGRATIONS[v] upgrades a version v-1 database to version v. Version 1 is the first layout.
-MIGRATIONS: dict[int, Migration] = {}
+MIGRATIONS: dict[int, Migration] = {2: _v2_researcher_tools}
 
 
 def _version(conn: Connection) -> int | None:

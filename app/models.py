@@ -10,13 +10,17 @@
                    agents fill probs/think_ms (issue 5), humans reaction_ms/time_left_s
     patch_tokens   opaque names of the images a player has been shown (goal, visited cells)
     events         page events (load, refresh, focus lost...), refused moves, state changes
+    agents         what each agent name stands for (spec, checkpoint and its sha256): an agent's
+                   stored games (plays with actor_kind 'agent', one per game) belong to that name
+    researcher_credentials   the researcher's login (a scrypt hash, never the password)
+    researcher_sessions      logged-in researcher browsers (sha256 of the cookie, CSRF token, expiry)
 """
 
 from __future__ import annotations
 
 from datetime import datetime
 
-from sqlalchemy import (JSON, Boolean, Float, ForeignKey, Index, Integer, String, Text, UniqueConstraint)
+from sqlalchemy import (JSON, Boolean, Float, ForeignKey, Index, Integer, String, Text, UniqueConstraint, text)
 from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from app.db import Base, UTCDateTime
@@ -95,7 +99,11 @@ class Game(Base):
 class Play(Base):
     __tablename__ = "plays"
     __table_args__ = (Index("ix_plays_study_game", "study_id", "game_key"),
-                      Index("ix_plays_participant", "participant_id"))
+                      Index("ix_plays_participant", "participant_id"),
+                      # an agent plays a game once: its stored game is the cache (issue 5)
+                      Index("ux_plays_agent_game", "actor", "game_key", unique=True,
+                            sqlite_where=text("actor_kind = 'agent'"),
+                            postgresql_where=text("actor_kind = 'agent'")))
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     token: Mapped[str] = mapped_column(String(64), unique=True)     # the only name the browser knows
@@ -168,3 +176,39 @@ class Event(Base):
     at: Mapped[datetime] = mapped_column(UTCDateTime)
     client_ms: Mapped[float | None] = mapped_column(Float)         # performance.now() when sent
     detail: Mapped[dict | None] = mapped_column(JSON)
+
+
+class AgentRecord(Base):
+    __tablename__ = "agents"
+
+    name: Mapped[str] = mapped_column(String(128), primary_key=True)   # = plays.actor of its games
+    spec: Mapped[str] = mapped_column(String(1000))                     # model.agents.registry spec
+    kind: Mapped[str] = mapped_column(String(40))
+    checkpoint_path: Mapped[str | None] = mapped_column(String(1000))
+    checkpoint_sha256: Mapped[str | None] = mapped_column(String(64))
+    origin: Mapped[str] = mapped_column(String(12))                     # study | upload
+    study_id: Mapped[str | None] = mapped_column(ForeignKey("studies.id"))   # uploads: the study it was added to
+    meta: Mapped[dict | None] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+
+
+class ResearcherCredential(Base):
+    __tablename__ = "researcher_credentials"
+
+    username: Mapped[str] = mapped_column(String(64), primary_key=True)
+    password_hash: Mapped[str] = mapped_column(String(300))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+
+
+class ResearcherSession(Base):
+    __tablename__ = "researcher_sessions"
+
+    token_hash: Mapped[str] = mapped_column(String(64), primary_key=True)   # sha256 of the cookie
+    username: Mapped[str] = mapped_column(String(64))
+    csrf_token: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    last_seen_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    expires_at: Mapped[datetime] = mapped_column(UTCDateTime)
+
+
+NEW_IN_V2 = ("agents", "researcher_credentials", "researcher_sessions")

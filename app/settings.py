@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field, field_validator
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from model.paths import PROJECT_ROOT
@@ -29,11 +29,33 @@ class Settings(BaseSettings):
     # Set when served over HTTPS, so the participant cookie is never sent in clear.
     cookie_secure: bool = False
 
+    # The researcher area (/researcher). With no password set here (AIRLOC_RESEARCHER_PASSWORD),
+    # one is generated at the first start, printed once, and only its hash is stored.
+    researcher_user: str = "researcher"
+    researcher_password: SecretStr | None = None
+    researcher_session_hours: float = Field(8.0, gt=0, le=24 * 14)    # a login lasts at most this long
+    researcher_idle_minutes: float = Field(60.0, gt=0, le=24 * 60)    # ... and ends after this long unused
+    # Agent checkpoints uploaded through the researcher area are kept here (by their sha256).
+    uploads_dir: Path = Path("var/uploads")
+    upload_max_bytes: int = Field(64 * 1024 * 1024, ge=1024)
+    # Torch threads for the agents' worker (0: leave torch's own setting). `airloc serve` uses 1,
+    # so inference never takes both cores from the web requests.
+    agent_threads: int = Field(0, ge=0, le=64)
+
     @field_validator("studies")
     @classmethod
     def _some_study(cls, v: list[Path]) -> list[Path]:
         if not v:
             raise ValueError("at least one study definition file is needed")
+        return v
+
+    @field_validator("researcher_password")
+    @classmethod
+    def _long_enough(cls, v: SecretStr | None) -> SecretStr | None:
+        if v is not None and v.get_secret_value() == "":
+            return None             # an empty variable means "not set"
+        if v is not None and len(v.get_secret_value()) < 10:
+            raise ValueError("the researcher password must have at least 10 characters")
         return v
 
     @field_validator("max_body_bytes")

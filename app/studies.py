@@ -72,6 +72,31 @@ class CompletionSection(_Section):
         return v
 
 
+class AgentsSection(_Section):
+    """The agents the humans are compared with (specs of model/agents/registry.py), e.g.
+    "privileged-random", "airloc:checkpoints/synth/airloc.pt", "all:checkpoints/synth".
+    Checkpoint paths are relative to the working folder or the project; a missing one is an error."""
+
+    compare: list[str] = Field(default_factory=list, max_length=50)
+    eval_list: bool = True        # also play the study split's whole fixed evaluation list
+    run_on_start: bool = True     # the server computes missing agent games in the background
+    seed: int = Field(0, ge=0)    # sampled agents: game g uses default_rng([seed, crc32(g.key)])
+
+    @field_validator("compare")
+    @classmethod
+    def _known_specs(cls, v: list[str]) -> list[str]:
+        from model.agents import registry
+        from model.checkpoint import CheckpointError
+
+        for i, text in enumerate(v):
+            try:
+                for spec in registry.expand([text]):
+                    registry.parse_spec(spec)
+            except (ValueError, FileNotFoundError, CheckpointError) as e:
+                raise ValueError(f"[{i}] {text!r}: {e}") from None
+        return v
+
+
 class StudyDefinition(_Section):
     id: str = Field(pattern=r"^[a-z0-9][a-z0-9-]{0,39}$")
     title: str = Field(min_length=1, max_length=200)
@@ -82,6 +107,7 @@ class StudyDefinition(_Section):
     assignment: AssignmentSection = Field(default_factory=AssignmentSection)
     text: TextSection
     completion: CompletionSection = Field(default_factory=CompletionSection)
+    agents: AgentsSection = Field(default_factory=AgentsSection)
     source: str = Field("", exclude=True)      # the file it came from (for messages)
 
     @field_validator("split", "practice_split")

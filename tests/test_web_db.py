@@ -35,7 +35,7 @@ def test_new_database_gets_schema_wal_and_foreign_keys(tmp_path):
 
 def test_migrations_run_in_order_and_are_recorded(tmp_path):
     engine = make_engine(f"sqlite:///{tmp_path}/db.sqlite")
-    init_schema(engine)
+    init_schema(engine, target=1)
     ran = []
 
     def v2(conn):
@@ -50,12 +50,12 @@ def test_migrations_run_in_order_and_are_recorded(tmp_path):
     assert ran == [2, 3] and version(engine) == 3
     assert "note" in {c["name"] for c in inspect(engine).get_columns("plays")}
     with pytest.raises(SchemaError, match="newer than this code"):
-        init_schema(engine)                     # code at version 1 refuses a version 3 database
+        init_schema(engine)                     # code at version 2 refuses a version 3 database
 
 
 def test_failed_migration_leaves_the_old_version(tmp_path):
     engine = make_engine(f"sqlite:///{tmp_path}/db.sqlite")
-    init_schema(engine)
+    init_schema(engine, target=1)
 
     def broken(conn):
         conn.execute(text("ALTER TABLE plays ADD COLUMN half VARCHAR(5)"))

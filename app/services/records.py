@@ -10,7 +10,7 @@ from __future__ import annotations
 import secrets
 from datetime import datetime
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app import models as m
@@ -34,8 +34,8 @@ def store_trajectory(db: Session, traj: Trajectory, now: datetime, study_id: str
         raise ValueError(f"only finished trajectories are stored, this one is {traj.outcome!r}")
     if db.get(m.Game, traj.game.key) is None:
         db.add(game_row(traj.game))
-    ordinal = len(db.scalars(select(m.Play.id).where(m.Play.actor == traj.actor,
-                                                     m.Play.actor_kind == traj.actor_kind)).all())
+    ordinal = db.scalar(select(func.count()).select_from(m.Play).where(m.Play.actor == traj.actor,
+                                                                       m.Play.actor_kind == traj.actor_kind))
     play = m.Play(token=secrets.token_urlsafe(18), study_id=study_id, game_key=traj.game.key, actor=traj.actor,
                   actor_kind=traj.actor_kind, participant_id=None, practice=traj.practice, ordinal=ordinal,
                   status=m.DONE, time_limit_s=traj.game.time_limit_s, created_at=now, started_at=now,

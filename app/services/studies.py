@@ -7,7 +7,7 @@ import json
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
@@ -20,6 +20,18 @@ from model.env.grid import Grid
 from model.paths import resolve_dataset
 from model.records import GameSpec
 
+if TYPE_CHECKING:
+    from model.agents.registry import AgentSpec
+
+
+@dataclass(frozen=True)
+class StudyAgent:
+    """An agent the study compares humans with: its recorded name, spec and identity."""
+
+    name: str
+    spec: "AgentSpec"
+    identity: dict           # kind, checkpoint path and sha256 (model.agents.registry.identity)
+
 
 @dataclass(frozen=True)
 class LoadedStudy:
@@ -28,6 +40,7 @@ class LoadedStudy:
     scored_pool: dict[int, tuple[GameSpec, ...]]    # the study split's fixed list, by difficulty
     practice_pool: tuple[GameSpec, ...]
     images: PatchImages
+    agents: tuple[StudyAgent, ...] = ()
     by_key: dict[str, GameSpec] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -49,6 +62,11 @@ class LoadedStudy:
 
     def game(self, key: str) -> GameSpec:
         return self.by_key[key]
+
+    def eval_list(self) -> list[GameSpec]:
+        """The study split's whole fixed evaluation list (every difficulty), at the study's T."""
+        g = self.definition.games
+        return self.dataset.games(self.definition.split, g.max_moves, g.time_limit_s)
 
 
 def default_dataset_path() -> Path:
@@ -85,7 +103,33 @@ def open_study(defn: StudyDefinition, default_data: Callable[[], Path] = default
     practice = tuple(ds.games(defn.practice_split, g.max_moves, g.time_limit_s))
     if not practice:
         raise StudyError(f"{where}: practice_split {defn.practice_split!r} of dataset {ds.name!r} has no games")
-    return LoadedStudy(defn, ds, pool, practice, PatchImages(ds))
+    return LoadedStudy(defn, ds, pool, practice, PatchImages(ds), study_agents(defn, ds))
+
+
+RESERVED_NAMES = ("human", "humans")
+
+
+def study_agents(defn: StudyDefinition, ds: PreparedDataset) -> tuple[StudyAgent, ...]:
+    """Build every agent once (a broken checkpoint fails here, at start, not mid-study)."""
+    if not defn.agents.compare:
+        return ()
+    from model.agents import registry
+
+    where = defn.source or defn.id
+    try:
+        built = registry.build_all(list(defn.agents.compare))
+    except (ValueError, FileNotFoundError) as e:
+        raise StudyError(f"{where}: agents.compare: {e}") from None
+    out = []
+    for spec, agent in built:
+        if agent.name.lower() in RESERVED_NAMES:
+            raise StudyError(f"{where}: agents.compare: {spec.text!r} is named {agent.name!r}, which the "
+                             f"reports use for the participants; name it with =NAME")
+        if agent.needs_masks and (ds.masks is None or ds.building_class is None):
+            raise StudyError(f"{where}: agents.compare: {agent.name!r} needs building masks, and dataset "
+                             f"{ds.name!r} has none")
+        out.append(StudyAgent(agent.name, spec, registry.identity(spec)))
+    return tuple(out)
 
 
 def definition_json(defn: StudyDefinition) -> dict:
