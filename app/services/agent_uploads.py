@@ -1,0 +1,91 @@
+"""A checkpoint uploaded through the researcher area becomes an agent of a study, once it has
+proved itself: it must be an AiRLoc checkpoint of an agent kind (agent, embedder, global),
+build into an agent, and play a game of the study's dataset. Only then is it kept (under its
+sha256, written atomically) and recorded in `agents`; anything else is refused with the reason.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import tempfile
+from datetime import datetime
+from pathlib import Path
+
+from sqlalchemy.orm import Session
+
+from app import models as m
+from app.services import agent_runner as ar
+from app.services.studies import RESERVED_NAMES, LoadedStudy
+from model import checkpoint
+from model.agents import registry
+
+
+class UploadError(ValueError):
+    pass
+
+
+def _load_checked(path: Path, filename: str) -> str:
+    """The agent kind the checkpoint at `path` makes (airloc, local, global)."""
+    try:
+        ck = checkpoint.load(path)
+    except checkpoint.CheckpointError as e:
+        raise UploadError(f"{filename}: {str(e).split(': ', 1)[-1]}") from None
+    kind = registry.CHECKPOINT_KIND_TO_AGENT.get(ck["kind"])
+    if kind is None:
+        raise UploadError(f"{filename}: a {ck['kind']!r} checkpoint is not an agent (agents load "
+                          f"{', '.join(registry.CHECKPOINT_KIND_TO_AGENT)} checkpoints)")
+    return kind
+
+
+def add_uploaded_agent(db: Session, runner: ar.AgentRunner, study: LoadedStudy, data: bytes, filename: str,
+                       name: str, privileged: bool, uploads_dir: Path, now: datetime) -> m.AgentRecord:
+    name = name.strip()
+    if not data:
+        raise UploadError("the file is empty")
+    if name and not registry.NAME_RE.match(name):
+        raise UploadError(f"name {name!r}: use letters, digits and . _ + - only (starting with a letter or digit)")
+    uploads_dir = Path(uploads_dir).resolve()
+    uploads_dir.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=uploads_dir, prefix=".upload-", suffix=".pt.partial")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        kind = _load_checked(Path(tmp), filename)
+        if privileged and not registry.KINDS[kind].walks:
+            raise UploadError(f"{filename}: a {kind} agent does not walk, so it has no privileged variant")
+        sha = hashlib.sha256(data).hexdigest()
+        final = uploads_dir / f"{sha}.pt"
+        spec_text = f"{registry.PRIVILEGED if privileged else ''}{kind}:{tmp}" + (f"={name}" if name else "")
+        try:
+            spec = registry.parse_spec(spec_text)
+            agent = registry.build(spec)
+        except (ValueError, RuntimeError, KeyError) as e:
+            raise UploadError(f"{filename}: the checkpoint does not build a {kind} agent ({e})") from None
+        if agent.name.lower() in RESERVED_NAMES:
+            raise UploadError(f"the name {agent.name!r} is kept for the participants; choose another")
+        old = db.get(m.AgentRecord, agent.name)
+        if old is not None:
+            same = old.checkpoint_sha256 == sha and old.kind == spec.kind
+            raise UploadError(f"an agent named {agent.name!r} exists already"
+                              + (" (this very checkpoint)" if same else "; give this one another name"))
+        if agent.needs_masks and (study.dataset.masks is None or study.dataset.building_class is None):
+            raise UploadError(f"{agent.name!r} needs building masks, and dataset {study.dataset.name!r} has none")
+        games = study.eval_list()
+        try:     # one game of the study's data, in the worker like all inference
+            runner.submit(lambda: ar.play_game(agent, study, games[0])).result(120)
+        except Exception as e:  # noqa: BLE001 - any failure to play is the reason to refuse it
+            raise UploadError(f"{filename}: the agent could not play a game of dataset {study.dataset.name!r} "
+                              f"({type(e).__name__}: {e})") from None
+        os.replace(tmp, final)
+        spec_text = f"{spec.kind}:{final}={agent.name}"
+        rec = m.AgentRecord(name=agent.name, spec=spec_text, kind=spec.kind, checkpoint_path=str(final),
+                            checkpoint_sha256=sha, origin="upload", study_id=study.id,
+                            meta={"filename": filename[:200], "describe": agent.describe()}, created_at=now)
+        db.add(rec)
+        db.flush()
+        return rec
+    finally:
+        Path(tmp).unlink(missing_ok=True)

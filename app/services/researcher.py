@@ -1,0 +1,134 @@
+"""What the researcher area shows and does: a study's live progress, its participants, and
+withdrawing or deleting a participant's data.
+
+Withdrawing keeps the rows but leaves them out of every result and export (the participant's
+unstarted games go back to the pool). Deleting removes the participant and everything that
+names them (their plays, moves, image tokens and events) in one transaction: all of it or,
+if anything fails, none of it. A `participant_deleted` event that names no one records that
+it happened.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+
+from sqlalchemy import delete, func, or_, select
+from sqlalchemy.orm import Session
+
+from app import models as m
+from app.services import participants as pp
+from app.services.studies import LoadedStudy
+
+ONLINE_WITHIN = timedelta(minutes=2)
+
+
+@dataclass
+class ParticipantLine:
+    id: int
+    external_id: str
+    id_source: str
+    state: str
+    consented_at: datetime
+    last_seen_at: datetime
+    online: bool
+    practice_done: int
+    scored_total: int
+    scored_done: int
+    successes: int
+    playing: bool
+
+
+def participant_line(p: m.Participant, now: datetime) -> ParticipantLine:
+    scored = [x for x in p.plays if not x.practice and x.status != m.RELEASED]
+    return ParticipantLine(
+        p.id, p.external_id, p.id_source, p.state, p.consented_at, p.last_seen_at,
+        p.state in pp.ACTIVE and now - p.last_seen_at <= ONLINE_WITHIN,
+        sum(1 for x in p.plays if x.practice and x.status == m.DONE), len(scored),
+        sum(1 for x in scored if x.status == m.DONE), sum(1 for x in scored if x.outcome == "success"),
+        any(x.status == m.STARTED for x in p.plays))
+
+
+def participant_lines(db: Session, study: LoadedStudy, now: datetime) -> list[ParticipantLine]:
+    ps = db.scalars(select(m.Participant).where(m.Participant.study_id == study.id).order_by(m.Participant.id))
+    return [participant_line(p, now) for p in ps]
+
+
+def progress(db: Session, study: LoadedStudy, now: datetime) -> dict:
+    """Counts for the dashboard (JSON-able; the page polls it)."""
+    lines = participant_lines(db, study, now)
+    states = Counter(x.state for x in lines)
+    row = db.get(m.Study, study.id)
+    pool = [g.key for d in study.scored_pool.values() for g in d]
+    finished = db.execute(
+        select(m.Play.game_key, m.Play.outcome).join(m.Participant, m.Play.participant_id == m.Participant.id)
+        .where(m.Play.study_id == study.id, m.Play.actor_kind == m.HUMAN, m.Play.practice.is_(False),
+               m.Play.status == m.DONE, m.Participant.state != m.WITHDRAWN)).all()
+    refusals = db.scalar(select(func.count()).select_from(m.Refusal).where(m.Refusal.study_id == study.id))
+    kept = [x for x in lines if x.state != m.WITHDRAWN]
+    return {
+        "study": study.id, "open": bool(row.is_open) if row else None,
+        "participants": len(lines), "states": {s: states.get(s, 0) for s in m.PARTICIPANT_STATES},
+        "online": sum(x.online for x in lines), "playing_now": sum(x.playing for x in lines),
+        "refusals": refusals,
+        "scored_finished": len(finished), "scored_assigned": sum(x.scored_total for x in kept),
+        "scored_successes": sum(1 for _, o in finished if o == "success"),
+        "practice_finished": sum(x.practice_done for x in kept),
+        "pool_games": len(pool), "pool_played": len({k for k, _ in finished} & set(pool)),
+        "at": now.isoformat(),
+    }
+
+
+def get_participant(db: Session, study: LoadedStudy, participant_id: int) -> m.Participant | None:
+    p = db.get(m.Participant, participant_id)
+    return p if p is not None and p.study_id == study.id else None
+
+
+def withdraw(db: Session, p: m.Participant, now: datetime) -> bool:
+    """Withdraw on the participant's behalf (e.g. they asked by e-mail). False if nothing changed."""
+    if p.state == m.WITHDRAWN:
+        return False
+    before = p.state
+    p.state = m.WITHDRAWN
+    for play in p.plays:
+        if play.status == m.ASSIGNED and not play.practice:
+            play.status = m.RELEASED
+    pp.log(db, p, "withdrawn_by_researcher", now, detail={"state_before": before})
+    return True
+
+
+def delete_participant(db: Session, p: m.Participant, now: datetime) -> dict[str, int]:
+    """Delete the participant's data; the caller commits (one transaction: all or nothing)."""
+    study_id, pid = p.study_id, p.id
+    db.flush()
+    for play in list(p.plays):          # the deleted rows must not be flushed back from the session
+        for mv in list(play.moves):
+            db.expunge(mv)
+        db.expunge(play)
+    db.expunge(p)
+    plays = select(m.Play.id).where(m.Play.participant_id == pid).scalar_subquery()
+    quiet = {"synchronize_session": False}
+    counts = {
+        "moves": db.execute(delete(m.Move).where(m.Move.play_id.in_(plays)), execution_options=quiet).rowcount,
+        "patch_tokens": db.execute(delete(m.PatchToken).where(m.PatchToken.play_id.in_(plays)),
+                                   execution_options=quiet).rowcount,
+        "events": db.execute(delete(m.Event).where(or_(m.Event.participant_id == pid, m.Event.play_id.in_(plays))),
+                             execution_options=quiet).rowcount,
+    }
+    counts["plays"] = db.execute(delete(m.Play).where(m.Play.participant_id == pid), execution_options=quiet).rowcount
+    counts["participants"] = db.execute(delete(m.Participant).where(m.Participant.id == pid),
+                                        execution_options=quiet).rowcount
+    db.add(m.Event(study_id=study_id, participant_id=None, play_id=None, kind="participant_deleted", at=now,
+                   detail={k: v for k, v in counts.items()}))
+    db.flush()
+    return counts
+
+
+def set_open(db: Session, study_id: str, is_open: bool, now: datetime) -> m.Study:
+    row = db.get(m.Study, study_id)
+    if row is None:
+        raise ValueError(f"study {study_id!r} is not in this database (it is registered when `airloc serve` "
+                         f"first serves it)")
+    row.is_open, row.updated_at = is_open, now
+    return row

@@ -1,0 +1,334 @@
+"""Humans against agents on the same games: the thesis's table, per-difficulty success, and
+the paired tests. Every number comes from game records (`model.records.Trajectory`) through
+`model.eval.metrics` (the evaluation's own definitions), so study and evaluation agree.
+
+What counts: the scored games participants finished (practice games and withdrawn
+participants left out). Each human game is paired with the agent's game of the same key
+(an agent plays a game once; a game played by two participants pairs twice with it).
+
+- Success % with Wilson 95% intervals (`model.eval.metrics.wilson`, scipy's binomtest).
+- McNemar's exact test per agent on the paired games: of the discordant pairs (b: only the
+  human succeeded, c: only the agent), is b ~ Binomial(b + c, 1/2)? Two-sided p from
+  `scipy.stats.binomtest(b, b + c, 0.5)`; p = 1 when there are no discordant pairs.
+- Bootstrap 95% intervals that resample participants (with all their games):
+  `scipy.stats.bootstrap`, percentile method, `n_resamples` resamples from a seeded
+  `numpy.random.default_rng(seed)`, for each row's success % and for agent minus humans.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections import defaultdict
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import binomtest, bootstrap
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app import models as m
+from app.services import agent_runner as ar
+from app.services.records import trajectory
+from app.services.studies import LoadedStudy
+from model.eval.metrics import summarize
+from model.records import Trajectory
+
+HUMANS = "humans"
+
+
+@dataclass
+class HumanGame:
+    participant: str          # external id
+    play_id: int
+    traj: Trajectory
+    time_used_s: float | None
+
+
+@dataclass
+class StudyData:
+    study: LoadedStudy
+    humans: list[HumanGame]
+    agents: list[str]
+    agent_games: dict[str, dict[str, Trajectory]]          # agent -> game key -> its game
+    eval_keys: list[str]
+    excluded: dict = field(default_factory=dict)
+
+
+def time_used_s(play: m.Play) -> float | None:
+    if play.started_at is None or play.ended_at is None:
+        return None
+    used = (play.ended_at - play.started_at).total_seconds()
+    return min(used, play.time_limit_s) if play.time_limit_s else used
+
+
+def load(db: Session, study: LoadedStudy) -> StudyData:
+    plays = db.scalars(select(m.Play).join(m.Participant, m.Play.participant_id == m.Participant.id).where(
+        m.Play.study_id == study.id, m.Play.actor_kind == m.HUMAN, m.Play.practice.is_(False),
+        m.Play.status == m.DONE, m.Participant.state != m.WITHDRAWN).order_by(m.Play.id)).all()
+    humans = [HumanGame(p.actor, p.id, trajectory(p), time_used_s(p)) for p in plays]
+    withdrawn = db.scalar(select(func.count()).select_from(m.Participant).where(
+        m.Participant.study_id == study.id, m.Participant.state == m.WITHDRAWN))
+    practice = db.scalar(select(func.count()).select_from(m.Play).where(
+        m.Play.study_id == study.id, m.Play.actor_kind == m.HUMAN, m.Play.practice.is_(True),
+        m.Play.status == m.DONE))
+    eval_keys = [g.key for g in study.eval_list()]
+    keys = set(eval_keys) | {h.traj.game.key for h in humans}
+    names = ar.agent_names(db, study)
+    agent_games = {n: {k: trajectory(p) for k, p in ar.stored_plays(db, n, keys).items()} for n in names}
+    return StudyData(study, humans, names, agent_games, eval_keys,
+                     {"withdrawn_participants": withdrawn, "practice_games": practice})
+
+
+# -- statistics ----------------------------------------------------------------------------------
+
+def mcnemar(human: list[bool], agent: list[bool]) -> dict:
+    """McNemar's exact test on paired outcomes (two-sided binomial test on the discordant pairs)."""
+    h, a = np.asarray(human, bool), np.asarray(agent, bool)
+    b, c = int(np.sum(h & ~a)), int(np.sum(~h & a))
+    p = float(binomtest(b, b + c, 0.5).pvalue) if b + c else 1.0
+    return {"pairs": int(h.size), "both": int(np.sum(h & a)), "human_only": b, "agent_only": c,
+            "neither": int(np.sum(~h & ~a)), "p_value": p}
+
+
+def cluster_bootstrap(groups: list[str], values: list[float], n_resamples: int, seed: int,
+                      baseline: list[float] | None = None) -> tuple[float, float] | None:
+    """95% percentile interval of 100 * mean(values) (minus that of `baseline`), resampling the
+    groups (participants) with replacement: a resample takes each drawn participant's games whole."""
+    if n_resamples < 1:
+        return None
+    order = sorted(set(groups))
+    if len(order) < 2:
+        return None
+    idx = {g: i for i, g in enumerate(order)}
+    n = np.zeros(len(order))
+    s = np.zeros(len(order))
+    base = np.zeros(len(order))
+    for g, v, *b in zip(groups, values, *([baseline] if baseline is not None else [])):
+        n[idx[g]] += 1
+        s[idx[g]] += v
+        if b:
+            base[idx[g]] += b[0]
+
+    def stat(i, axis=-1):
+        i = np.asarray(i, dtype=int)
+        return 100.0 * (s[i].sum(axis) - base[i].sum(axis)) / n[i].sum(axis)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")     # a degenerate resample distribution is a fine answer here
+        res = bootstrap((np.arange(len(order)),), stat, vectorized=True, n_resamples=n_resamples,
+                        method="percentile", confidence_level=0.95, rng=np.random.default_rng(seed))
+    lo, hi = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    return (lo, hi) if np.isfinite(lo) and np.isfinite(hi) else None
+
+
+def _agent_seconds(t: Trajectory) -> float | None:
+    ms = [s.think_ms for s in t.steps if s.think_ms is not None]
+    return sum(ms) / 1000 if ms else None
+
+
+def _mean(xs) -> float | None:
+    xs = [x for x in xs if x is not None]
+    return float(np.mean(xs)) if xs else None
+
+
+def report(data: StudyData, n_resamples: int = 2000, seed: int = 0, now: datetime | None = None) -> dict:
+    """The comparison as a JSON-able dict (what the page, the Markdown and the figures show)."""
+    st = data.study
+    humans = data.humans
+    groups = [h.participant for h in humans]
+    h_ok = [float(h.traj.success) for h in humans]
+    rows = [{"actor": HUMANS, "kind": "human", "participants": len(set(groups)),
+             "summary": summarize([h.traj for h in humans]).to_dict(),
+             "s_per_game": _mean(h.time_used_s for h in humans),
+             "bootstrap_ci95": cluster_bootstrap(groups, h_ok, n_resamples, seed), "coverage": [len(humans), len(humans)]}]
+    for name in data.agents:
+        games = data.agent_games.get(name, {})
+        pairs = [(h, games[h.traj.game.key]) for h in humans if h.traj.game.key in games]
+        a_trajs = [a for _, a in pairs]
+        pg = [h.participant for h, _ in pairs]
+        a_ok = [float(a.success) for _, a in pairs]
+        ph_ok = [float(h.traj.success) for h, _ in pairs]
+        test = mcnemar([bool(x) for x in ph_ok], [bool(x) for x in a_ok])
+        rows.append({
+            "actor": name, "kind": "agent", "coverage": [len(pairs), len(humans)],
+            "summary": summarize(a_trajs).to_dict(), "s_per_game": _mean(_agent_seconds(a) for a in a_trajs),
+            "bootstrap_ci95": cluster_bootstrap(pg, a_ok, n_resamples, seed),
+            "vs_humans": {**test,
+                          "humans_success_pct": 100 * float(np.mean(ph_ok)) if ph_ok else None,
+                          "agent_success_pct": 100 * float(np.mean(a_ok)) if a_ok else None,
+                          "difference_pct": 100 * (float(np.mean(a_ok)) - float(np.mean(ph_ok))) if pairs else None,
+                          "difference_bootstrap_ci95": cluster_bootstrap(pg, a_ok, n_resamples, seed, baseline=ph_ok)}})
+    eval_rows = []
+    for name in data.agents:
+        games = data.agent_games.get(name, {})
+        trajs = [games[k] for k in data.eval_keys if k in games]
+        eval_rows.append({"actor": name, "kind": "agent", "coverage": [len(trajs), len(data.eval_keys)],
+                          "summary": summarize(trajs).to_dict(), "s_per_game": _mean(_agent_seconds(t) for t in trajs)})
+    d = st.definition
+    return {
+        "study": {"id": st.id, "title": d.title, "dataset": st.dataset.name, "dataset_hash": st.dataset.hash,
+                  "split": d.split, "T": d.games.max_moves, "time_limit_s": d.games.time_limit_s,
+                  "agents": data.agents},
+        "generated_at": (now.isoformat() if now else None),
+        "humans": {"participants": len(set(groups)), "games": len(humans), "excluded": data.excluded},
+        "bootstrap": {"resamples": n_resamples, "seed": seed, "method": "percentile, resampling participants",
+                      "confidence": 0.95},
+        "same_games": rows,
+        "eval_list": {"games": len(data.eval_keys), "rows": eval_rows},
+    }
+
+
+# -- tables and figures ------------------------------------------------------------------------
+
+DASH = "–"
+
+
+def _f(v, digits: int = 1) -> str:
+    return DASH if v is None else f"{v:.{digits}f}"
+
+
+def _ci(ci) -> str:
+    if not ci:
+        return DASH
+    return f"{ci[0]:.1f} to {ci[1]:.1f}" if ci[0] < 0 else f"{ci[0]:.1f}–{ci[1]:.1f}"
+
+
+def _n(k: int, what: str) -> str:
+    return f"{k} {what}{'s' * (k != 1)}"
+
+
+def _p(p) -> str:
+    return DASH if p is None else (f"{p:.3f}" if p >= 0.001 else f"{p:.1e}")
+
+
+def _table(header: list[str], rows: list[list[str]], left: int = 1) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "|" + "|".join([":---"] * left + ["---:"] * (len(header) - left)) + "|"]
+    return out + ["| " + " | ".join(r) + " |" for r in rows]
+
+
+def main_rows(rep: dict) -> list[list[str]]:
+    out = []
+    for r in rep["same_games"]:
+        s = r["summary"]
+        games = str(s["games"]) if r["kind"] == "human" or r["coverage"][0] == r["coverage"][1] \
+            else f"{s['games']} of {r['coverage'][1]}"
+        out.append([r["actor"], games, _f(s["success_pct"]), _ci(s["success_ci95"]), _ci(r["bootstrap_ci95"]),
+                    _f(s["step_ratio"], 2), _f(s["steps"], 2), _f(s["residual_distance"], 2),
+                    _f(s["ms_per_action"], 0 if r["kind"] == "human" else 2), _f(r["s_per_game"], 2)])
+    return out
+
+
+MAIN_HEADER = ["Actor", "Games", "Success %", "95% CI (Wilson)", "95% CI (bootstrap, participants)", "Step ratio",
+               "Steps", "Residual dist.", "ms / action", "s / game"]
+PAIRED_HEADER = ["Agent", "Pairs", "Both", "Humans only", "Agent only", "Neither", "Humans %", "Agent %",
+                 "Agent − humans (pp)", "95% CI (bootstrap)", "McNemar p"]
+
+
+def paired_rows(rep: dict) -> list[list[str]]:
+    out = []
+    for r in rep["same_games"][1:]:
+        v = r["vs_humans"]
+        out.append([r["actor"], str(v["pairs"]), str(v["both"]), str(v["human_only"]), str(v["agent_only"]),
+                    str(v["neither"]), _f(v["humans_success_pct"]), _f(v["agent_success_pct"]),
+                    _f(v["difference_pct"]), _ci(v["difference_bootstrap_ci95"]), _p(v["p_value"])])
+    return out
+
+
+def difficulty_rows(rep: dict) -> tuple[list[str], list[list[str]]]:
+    ds = sorted({int(d) for r in rep["same_games"] for d in r["summary"]["by_difficulty"]})
+    rows = []
+    for r in rep["same_games"]:
+        by = r["summary"]["by_difficulty"]
+        rows.append([r["actor"]] + [f"{_f(by[str(d)]['success_pct'])} ({by[str(d)]['games']})" if str(d) in by
+                                    else DASH for d in ds])
+    return ["Actor"] + [f"d = {d}" for d in ds], rows
+
+
+EVAL_HEADER = ["Agent", "Games", "Success %", "95% CI (Wilson)", "Step ratio", "Steps", "Residual dist.", "ms / action"]
+
+
+def eval_rows(rep: dict) -> list[list[str]]:
+    out = []
+    for r in rep["eval_list"]["rows"]:
+        s = r["summary"]
+        games = str(s["games"]) if r["coverage"][0] == r["coverage"][1] else f"{s['games']} of {r['coverage'][1]}"
+        out.append([r["actor"], games, _f(s["success_pct"]), _ci(s["success_ci95"]), _f(s["step_ratio"], 2),
+                    _f(s["steps"], 2), _f(s["residual_distance"], 2), _f(s["ms_per_action"], 2)])
+    return out
+
+
+def markdown(rep: dict) -> str:
+    st, hu, bs = rep["study"], rep["humans"], rep["bootstrap"]
+    ex = hu["excluded"]
+    lines = [f"# Study report: {st['title']} ({st['id']})", "",
+             f"Dataset {st['dataset']} (hash `{st['dataset_hash'][:16]}`), {st['split']} split, T = {st['T']}, "
+             f"{st['time_limit_s']:g} s per game. {hu['participants']} participant{'s' * (hu['participants'] != 1)}, "
+             f"{hu['games']} scored game{'s' * (hu['games'] != 1)} "
+             f"(left out: {_n(ex.get('withdrawn_participants', 0), 'withdrawn participant')}, "
+             f"{_n(ex.get('practice_games', 0), 'practice game')}).", "",
+             "Success % with its Wilson 95% interval and a bootstrap 95% interval that resamples participants "
+             f"({bs['resamples']} resamples, seed {bs['seed']}, percentile method); step ratio over successful games "
+             "only (moves / Chebyshev distance); steps over all games; residual distance (final cell to goal) over "
+             "failed games only; ms / action is the human's reaction time or the agent's time to choose; s / game the "
+             "time a game took. Agents are scored on the games the humans played, each human game paired with the "
+             "agent's game of the same key.", "",
+             "## Humans and agents on the same games", ""]
+    lines += _table(MAIN_HEADER, main_rows(rep))
+    if len(rep["same_games"]) > 1:
+        lines += ["", "## Paired comparison with the humans (McNemar's exact test)", "",
+                  "Both / Humans only / Agent only / Neither: pairs by who reached the goal. p: two-sided exact "
+                  "binomial test of the discordant pairs (McNemar). The interval is a bootstrap over participants "
+                  "of agent minus humans, in percentage points.", ""]
+        lines += _table(PAIRED_HEADER, paired_rows(rep))
+    header, rows = difficulty_rows(rep)
+    lines += ["", "## Success % per difficulty (games)", ""] + _table(header, rows)
+    if rep["eval_list"]["rows"]:
+        lines += ["", f"## Agents on the whole evaluation list ({rep['eval_list']['games']} games of the "
+                      f"{st['split']} split)", ""] + _table(EVAL_HEADER, eval_rows(rep))
+    return "\n".join(lines) + "\n"
+
+
+def _as_eval_report(rep: dict, rows: list[dict], what: str) -> dict:
+    """The shape `model.eval.plots.difficulty_figure` draws (an evaluation report's results)."""
+    T = rep["study"]["T"]
+    results = [{"agent": r["actor"], "T": T, "play": "deterministic", "seeds": 0, "summary": r["summary"]}
+               for r in rows if r["summary"]["games"]]
+    return {"config": {"dataset": f"{rep['study']['dataset']} ({what})", "split": rep["study"]["split"]},
+            "results": results}
+
+
+def figures(rep: dict, out_dir: Path) -> dict[str, Path]:
+    """success-by-difficulty.png: humans and every agent on the humans' games (the thesis's
+    Figure 14); success-by-difficulty-eval.png: the agents on the whole evaluation list."""
+    from model.eval.plots import difficulty_figure
+
+    out: dict[str, Path] = {}
+    T = rep["study"]["T"]
+    same = _as_eval_report(rep, rep["same_games"], "humans' games")
+    if same["results"]:
+        out["success-by-difficulty.png"] = difficulty_figure(same, T, Path(out_dir) / "success-by-difficulty.png")
+    ev = _as_eval_report(rep, rep["eval_list"]["rows"], "evaluation list")
+    if ev["results"]:
+        out["success-by-difficulty-eval.png"] = difficulty_figure(ev, T, Path(out_dir) / "success-by-difficulty-eval.png")
+    return out
+
+
+def coverage(db: Session, study: LoadedStudy) -> dict[str, dict[str, list[int]]]:
+    """Per agent: how many of the humans' games and of the evaluation list it has played."""
+    played = [g.key for g in ar.human_games(db, study)]
+    ev = [g.key for g in study.eval_list()]
+    out = {}
+    for name in ar.agent_names(db, study):
+        have = set(ar.stored_plays(db, name, set(played) | set(ev)))
+        out[name] = {"played": [sum(k in have for k in played), len(played)],
+                     "eval": [sum(k in have for k in ev), len(ev)]}
+    return out
+
+
+def by_participant(data: StudyData) -> dict[str, list[HumanGame]]:
+    out: dict[str, list[HumanGame]] = defaultdict(list)
+    for h in data.humans:
+        out[h.participant].append(h)
+    return out
