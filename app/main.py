@@ -11,7 +11,7 @@ from typing import Callable
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 from markupsafe import Markup, escape
@@ -21,8 +21,9 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from app.db import init_schema, make_engine, session_factory
 from app.errors import ApiError
 from app.middleware import BodyLimit, SecurityHeaders
-from app.routes import game, participant
-from app.services import sweep
+from app.researcher_deps import LoginRequired, PageError
+from app.routes import agents, game, participant, researcher
+from app.services import agent_runner, researcher_auth, sweep
 from app.services.studies import LoadedStudy, open_study, register
 from app.settings import Settings
 from app.studies import load_study
@@ -79,8 +80,16 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
     with sessions() as db:
         for s in studies.values():
             register(db, s, clock())
+            agent_runner.register_agents(db, s, clock())
         sweep.run(db, studies, clock())
+        credentials = researcher_auth.bootstrap(db, settings, clock())
         db.commit()
+    if credentials.generated_password:
+        # Shown this once: only its hash is stored. Set AIRLOC_RESEARCHER_PASSWORD to choose one.
+        print(f"researcher area: http://{settings.host}:{settings.port}/researcher  user {credentials.username!r}  "
+              f"password {credentials.generated_password!r}  (generated now and shown only this once; only its "
+              f"hash is stored)", flush=True)
+    runner = agent_runner.AgentRunner(sessions, clock, settings.agent_threads)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -94,13 +103,22 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
                     log.exception("sweep failed")
 
         task = asyncio.create_task(sweeper())
+        for s in studies.values():      # agents catch up on the games they have not played yet
+            if s.agents and s.definition.agents.run_on_start:
+                try:
+                    await run_in_threadpool(runner.ensure_study, s)
+                except Exception:   # noqa: BLE001 - the researcher page shows and retries it
+                    log.exception("queueing the agents of study %s failed", s.id)
         yield
         task.cancel()
+        await run_in_threadpool(runner.stop)
         engine.dispose()
 
     app = FastAPI(title="AiRLoc study", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
     app.state.settings, app.state.studies, app.state.clock = settings, studies, clock
     app.state.engine, app.state.sessions = engine, sessions
+    app.state.runner, app.state.researcher_credentials = runner, credentials
+    app.state.failed_logins = researcher_auth.FailedLogins()
     templates = Jinja2Templates(directory=str(TEMPLATES))
     templates.env.filters["paragraphs"] = paragraphs
     templates.env.globals["asset_version"] = asset_version()
@@ -108,21 +126,39 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
 
     app.include_router(participant.router)
     app.include_router(game.router)
+    app.include_router(researcher.router)
+    app.include_router(agents.router)
     app.mount("/static", StaticFiles(directory=str(STATIC)), name="static")
     _errors(app)
     app.add_middleware(SecurityHeaders)
-    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    # Checkpoint uploads (a logged-in researcher's browser only) may be larger than study requests.
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes,
+                       larger={"pattern": agents.UPLOAD_PATH, "limit": settings.upload_max_bytes,
+                               "cookie": researcher_auth.COOKIE})
     return app
 
 
 def _is_api(request: Request) -> bool:
-    return request.url.path.startswith("/api/")
+    return request.url.path.startswith(("/api/", "/researcher/api/", "/researcher/img/"))
 
 
 def _errors(app: FastAPI) -> None:
     @app.exception_handler(ApiError)
     async def api_error(request: Request, e: ApiError):
         return JSONResponse(e.body(), status_code=e.status)
+
+    @app.exception_handler(LoginRequired)
+    async def login_required(request: Request, e: LoginRequired):
+        from urllib.parse import quote
+
+        return RedirectResponse(f"/researcher/login?next={quote(e.next_url, safe='/')}", 303)
+
+    @app.exception_handler(PageError)
+    async def page_error(request: Request, e: PageError):
+        return request.app.state.templates.TemplateResponse(
+            request, "researcher/message.html", {"title": e.title, "text": e.text, "rsession": None,
+                                                 "studies": list(request.app.state.studies.values())},
+            status_code=e.status)
 
     @app.exception_handler(RequestValidationError)
     async def invalid(request: Request, e: RequestValidationError):

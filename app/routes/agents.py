@@ -1,0 +1,136 @@
+"""The model server's routes (researcher only): the study's agents, running them, uploading a
+checkpoint, an agent's trajectory for a game, and the policy's distribution at a given state."""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from fastapi import APIRouter, Depends, Request
+from fastapi.responses import HTMLResponse
+from sqlalchemy.orm import Session
+
+from app import models as m
+from app.deps import get_db, now
+from app.errors import ApiError, not_found
+from app.researcher_deps import checked_form, csrf_header, researcher, rstudy
+from app.routes.researcher import back, render
+from app.services import agent_runner as ar
+from app.services.agent_uploads import UploadError, add_uploaded_agent
+from app.services.studies import LoadedStudy
+from model.records import GameSpec
+
+router = APIRouter(prefix="/researcher")
+UPLOAD_PATH = "/researcher/studies/{study_id}/agents/upload"
+
+
+def _agent_name(db: Session, st: LoadedStudy, name: str) -> str:
+    names = ar.agent_names(db, st)
+    if name not in names:
+        raise not_found(f"study {st.id!r} has no agent {name!r} (agents: {', '.join(names) or 'none'})")
+    return name
+
+
+def _game(db: Session, st: LoadedStudy, key: str) -> GameSpec:
+    if key in st.by_key:
+        return st.by_key[key]
+    row = db.get(m.Game, key)
+    if row is None or row.dataset_hash != st.dataset.hash:
+        raise not_found(f"no game {key!r} in study {st.id!r}'s dataset")
+    return ar.spec_from_game_row(row, st.definition.games.time_limit_s)
+
+
+@router.get("/studies/{study_id}/agents", response_class=HTMLResponse)
+def agents_page(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
+                db: Session = Depends(get_db), done: str | None = None, error: str | None = None):
+    from app.routes.researcher import _agents_status
+
+    return render(request, "agents.html", s, st=st, agents=_agents_status(db, request, st), done=done, error=error,
+                  max_mb=request.app.state.settings.upload_max_bytes // (1024 * 1024))
+
+
+@router.post("/studies/{study_id}/agents/run")
+async def run_agents(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
+                     db: Session = Depends(get_db)):
+    form = await checked_form(request, s)
+    names = ar.agent_names(db, st)
+    only = form.get("agent")
+    db.commit()
+    jobs = request.app.state.runner.ensure_study(st, [only] if only in names else None)
+    where = form.get("back") if form.get("back") in ("agents", "study") else "agents"
+    url = f"/researcher/studies/{st.id}" + ("/agents" if where == "agents" else "")
+    return back(url, done=f"queued {sum(j.total for j in jobs)} games for {len(jobs)} agents" if jobs
+                else "nothing to run: every agent has played every game")
+
+
+@router.post("/studies/{study_id}/agents/upload")
+async def upload_agent(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
+                       db: Session = Depends(get_db), t: datetime = Depends(now)):
+    form = await checked_form(request, s)
+    f = form.get("checkpoint")
+    if f is None or not hasattr(f, "read"):
+        return back(f"/researcher/studies/{st.id}/agents", error="choose a checkpoint file to upload")
+    data = await f.read()
+    limit = request.app.state.settings.upload_max_bytes
+    if len(data) > limit:
+        return back(f"/researcher/studies/{st.id}/agents", error=f"the file is over {limit} bytes")
+    try:
+        rec = add_uploaded_agent(db, request.app.state.runner, st, data, f.filename or "upload", str(form.get("name", "")),
+                                 form.get("privileged") == "1", request.app.state.settings.uploads_dir, t)
+    except UploadError as e:
+        db.rollback()
+        return back(f"/researcher/studies/{st.id}/agents", error=f"refused: {e}")
+    db.commit()
+    if form.get("run") == "1":
+        request.app.state.runner.ensure_study(st, [rec.name])
+    return back(f"/researcher/studies/{st.id}/agents", done=f"added agent {rec.name!r} ({rec.kind}, sha256 "
+                                                            f"{rec.checkpoint_sha256[:12]})")
+
+
+# -- the model server's API ----------------------------------------------------------------------
+
+@router.get("/api/studies/{study_id}/agents")
+def list_agents(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
+                db: Session = Depends(get_db)):
+    from app.routes.researcher import _agents_status
+
+    return {"study": st.id, "agents": _agents_status(db, request, st)}
+
+
+@router.post("/api/studies/{study_id}/agents/run")
+def run_agents_api(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(csrf_header),
+                   db: Session = Depends(get_db)):
+    db.commit()
+    jobs = request.app.state.runner.ensure_study(st)
+    return {"jobs": [j.to_dict() for j in jobs]}
+
+
+@router.get("/api/studies/{study_id}/agents/{name}/trajectory")
+def agent_trajectory(request: Request, name: str, game: str, st: LoadedStudy = Depends(rstudy),
+                     s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db)):
+    """The agent's game (played now if it has not played it yet; then stored)."""
+    name = _agent_name(db, st, name)
+    spec = _game(db, st, game)
+    db.commit()
+    t = request.app.state.runner.trajectory(st, name, spec)
+    rec = t.to_dict()
+    return {"agent": name, "game": spec.key, "outcome": t.outcome, "success": t.success, "n_moves": t.n_steps,
+            "final": list(t.final_cell), "steps": rec["steps"], "record": rec}
+
+
+@router.get("/api/studies/{study_id}/agents/{name}/policy")
+def agent_policy(request: Request, name: str, game: str, actions: str = "", st: LoadedStudy = Depends(rstudy),
+                 s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db)):
+    """The policy's distribution over the 8 moves at the state reached from the game's start by
+    `actions` (comma-separated, 0 = up then clockwise), and at every state on the way."""
+    name = _agent_name(db, st, name)
+    spec = _game(db, st, game)
+    try:
+        path = [int(a) for a in actions.split(",") if a.strip() != ""]
+    except ValueError:
+        raise ApiError(422, "invalid_request", f"actions must be comma-separated integers 0..7, got {actions!r}") from None
+    db.commit()
+    try:
+        out = request.app.state.runner.probe(st, name, spec, path)
+    except ar.ProbeError as e:
+        raise ApiError(409 if "ends after" in str(e) else 422, "bad_path", str(e)) from None
+    return {"game": spec.key, "actions": path, **out}
