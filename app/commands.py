@@ -1,7 +1,7 @@
-"""`airloc serve` (the web study) and `airloc study ...` (check and list study definitions).
-
-Researcher tools (open, close, export, report) join the `study` group in issue 5: add a
-subparser in `register_study_commands`.
+"""`airloc serve` (the web study) and `airloc study ...`: check and list study definitions,
+open or close a study, export its data, report humans against agents, set the researcher's
+password. The commands that read a study's data take `--db` (default: the server's setting,
+AIRLOC_DATABASE_URL) and a study given by id (as stored there) or by its definition file.
 """
 
 from __future__ import annotations
@@ -24,12 +24,15 @@ def cmd_serve(a: argparse.Namespace) -> int:
     if a.study:
         overrides["studies"] = [Path(p) for p in a.study]
     settings = Settings(**overrides)
+    if settings.agent_threads == 0 and a.agent_threads:
+        settings = settings.model_copy(update={"agent_threads": a.agent_threads})
     app = create_app(settings)
     for s in app.state.studies.values():
         print(f"study {s.id!r} ({s.definition.title}) on dataset {s.dataset.name!r}: "
               f"{s.n_scored} scored games from {s.definition.split!r}, practice from {s.definition.practice_split!r}")
         print(f"  entry link: http://{settings.host}:{settings.port}/s/{s.id}"
               f"   (Prolific: ...?PROLIFIC_PID={{{{%PROLIFIC_PID%}}}}&STUDY_ID={{{{%STUDY_ID%}}}}&SESSION_ID={{{{%SESSION_ID%}}}})")
+    print(f"  researcher area: http://{settings.host}:{settings.port}/researcher (user {settings.researcher_user!r})")
     print(f"  database: {settings.database_url}")
     uvicorn.run(app, host=settings.host, port=settings.port, log_level=a.log_level)
     return 0
@@ -47,6 +50,9 @@ def cmd_check(a: argparse.Namespace) -> int:
               f"{g.n_scored} scored games from {s.definition.split!r} ({pool}), "
               f"{len(s.practice_pool)} practice games from {s.definition.practice_split!r}, "
               f"T={g.max_moves}, {g.time_limit_s:g} s")
+        for ag in s.agents:
+            ck = ag.identity["checkpoint"]
+            print(f"  agent {ag.name!r}: {ag.spec.text}" + (f" (sha256 {ag.identity['checkpoint_sha256'][:12]})" if ck else ""))
     return 0
 
 
@@ -61,7 +67,8 @@ def cmd_list(a: argparse.Namespace) -> int:
     for f in files:
         try:
             d = load_study(f)
-            print(f"{d.id:<20} {d.title:<40} dataset={d.dataset} split={d.split} games={d.games.n_scored}  ({f})")
+            print(f"{d.id:<20} {d.title:<40} dataset={d.dataset} split={d.split} games={d.games.n_scored} "
+                  f"agents={len(d.agents.compare)}  ({f})")
         except StudyError as e:
             print(f"{f.stem:<20} INVALID: {str(e).splitlines()[-1].strip()}  ({f})")
     return 0
@@ -73,6 +80,136 @@ def cmd_screenshot(a: argparse.Namespace) -> int:
     out = game_screenshot(Path(a.study), Path(a.out))
     print(f"wrote {out}")
     return 0
+
+
+# -- researcher tools on a study's database ----------------------------------------------------------
+
+def _sessions(url: str | None):
+    """Sessions on an existing database (migrated to the current schema)."""
+    from sqlalchemy.engine import make_url
+
+    from app.db import init_schema, make_engine, session_factory
+    from app.settings import Settings
+
+    url = url or Settings().database_url
+    u = make_url(url)
+    if u.get_backend_name() == "sqlite" and u.database not in (None, "", ":memory:") and not Path(u.database).is_file():
+        raise FileNotFoundError(f"no database at {u.database} (give the server's database with --db, or set "
+                                f"AIRLOC_DATABASE_URL)")
+    engine = make_engine(url)
+    init_schema(engine)
+    return session_factory(engine), url
+
+
+def _load(study: str, sessions, url: str):
+    """The study named by id (its definition as the database holds it) or by a definition file."""
+    from sqlalchemy import select
+
+    from app import models as m
+    from app.services.studies import open_study
+    from app.studies import StudyDefinition, StudyError, load_study
+
+    p = Path(study)
+    with sessions() as db:
+        if p.suffix == ".toml" or p.is_file():
+            defn = load_study(p)
+        else:
+            row = db.get(m.Study, study)
+            if row is None:
+                known = ", ".join(db.scalars(select(m.Study.id))) or "none"
+                raise StudyError(f"no study {study!r} in {url} (studies there: {known}); give its id or its file")
+            defn = StudyDefinition.model_validate({**row.definition, "source": f"study {study!r} in {url}"})
+        if db.get(m.Study, defn.id) is None:
+            raise StudyError(f"study {defn.id!r} has no data in {url}: it is recorded when `airloc serve` first "
+                             f"serves it")
+    return open_study(defn)
+
+
+def _now():
+    from datetime import datetime, timezone
+
+    return datetime.now(timezone.utc)
+
+
+def cmd_open_close(a: argparse.Namespace) -> int:
+    from app.services import researcher as rs
+
+    from app.studies import load_study
+
+    sessions, url = _sessions(a.db)
+    sid = load_study(a.study).id if a.study.endswith(".toml") or Path(a.study).is_file() else a.study
+    with sessions() as db:
+        rs.set_open(db, sid, a.study_cmd == "open", _now())
+        db.commit()
+    print(f"study {sid!r} is {'open to new participants' if a.study_cmd == 'open' else 'closed to new participants (those who joined can finish)'} ({url})")
+    return 0
+
+
+def cmd_export(a: argparse.Namespace) -> int:
+    from app.services import exports as ex
+    from model.paths import runs_dir
+
+    sessions, url = _sessions(a.db)
+    st = _load(a.study, sessions, url)
+    opts = ex.ExportOptions(include_practice=a.include_practice, include_withdrawn=a.include_withdrawn)
+    with sessions() as db:
+        files = ex.csv_files(db, st, opts)
+    out = Path(a.out) if a.out else runs_dir() / "study" / st.id / "export"
+    ex.write_folder(files, out, overwrite=a.overwrite)
+    for name, text in files.items():
+        print(f"{out / name}: {text.count(chr(10)) - 1} rows")
+    return 0
+
+
+def cmd_report(a: argparse.Namespace) -> int:
+    import json
+
+    from app.services import agent_runner as ar
+    from app.services import statistics as stats
+    from model.io import atomic_write_text
+    from model.paths import runs_dir
+
+    sessions, url = _sessions(a.db)
+    st = _load(a.study, sessions, url)
+    with sessions() as db:
+        ar.register_agents(db, st, _now())
+        db.commit()
+    if not a.no_run:
+        n = ar.run_missing(sessions, _now, st, progress=not a.quiet)
+        if not a.quiet:
+            print(f"agents played {n} missing games")
+    with sessions() as db:
+        rep = stats.report(stats.load(db, st), a.resamples, a.seed, _now())
+    out = Path(a.out) if a.out else runs_dir() / "study" / st.id / "report"
+    md = stats.markdown(rep)
+    atomic_write_text(out / "report.json", json.dumps(rep, indent=1) + "\n")
+    atomic_write_text(out / "report.md", md)
+    figs = stats.figures(rep, out)
+    print(md)
+    print(f"wrote {out / 'report.json'}, {out / 'report.md'}" + "".join(f", {p}" for p in figs.values()))
+    return 0
+
+
+def cmd_password(a: argparse.Namespace) -> int:
+    import os
+
+    from app.services import researcher_auth as auth
+    from app.settings import Settings
+
+    sessions, url = _sessions(a.db)
+    user = a.user or Settings().researcher_user
+    with sessions() as db:
+        password = auth.reset_password(db, user, _now())
+        db.commit()
+    print(f"researcher {user!r}: new password {password!r} (shown once; only its hash is stored in {url}; "
+          f"every researcher session was ended)")
+    if os.environ.get("AIRLOC_RESEARCHER_PASSWORD"):
+        print("note: AIRLOC_RESEARCHER_PASSWORD is set, and the server uses it instead of the stored password")
+    return 0
+
+
+def _db_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--db", help="database URL (default: AIRLOC_DATABASE_URL or sqlite:///var/airloc.sqlite)")
 
 
 def register_study_commands(sub: argparse._SubParsersAction) -> None:
@@ -89,6 +226,37 @@ def register_study_commands(sub: argparse._SubParsersAction) -> None:
     sh.add_argument("--out", default=str(PROJECT_ROOT / "static" / "img" / "game-screen.png"))
     sh.set_defaults(func=cmd_screenshot)
 
+    for name, what in (("open", "let new participants join a study"),
+                       ("close", "take no new participants (those who joined can finish)")):
+        oc = sub.add_parser(name, help=what)
+        oc.add_argument("study", help="study id, or its definition file")
+        _db_arg(oc)
+        oc.set_defaults(func=cmd_open_close)
+
+    ex = sub.add_parser("export", help="CSV of moves, games, participants and a data dictionary")
+    ex.add_argument("study", help="study id (as stored in the database), or its definition file")
+    _db_arg(ex)
+    ex.add_argument("--out", help="output folder (default runs/study/<id>/export)")
+    ex.add_argument("--include-practice", action="store_true", help="keep practice games (flagged in `practice`)")
+    ex.add_argument("--include-withdrawn", action="store_true", help="keep withdrawn participants")
+    ex.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    ex.set_defaults(func=cmd_export)
+
+    rp = sub.add_parser("report", help="humans against every agent on the same games: tables, tests, figures")
+    rp.add_argument("study", help="study id (as stored in the database), or its definition file")
+    _db_arg(rp)
+    rp.add_argument("--out", help="output folder (default runs/study/<id>/report)")
+    rp.add_argument("--no-run", action="store_true", help="do not play the agents' missing games first")
+    rp.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples of participants (default 2000)")
+    rp.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+    rp.add_argument("--quiet", action="store_true", help="no progress bar")
+    rp.set_defaults(func=cmd_report)
+
+    pw = sub.add_parser("password", help="set a new random researcher password (printed once) and end all sessions")
+    _db_arg(pw)
+    pw.add_argument("--user", help="user name (default: AIRLOC_RESEARCHER_USER or 'researcher')")
+    pw.set_defaults(func=cmd_password)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("serve", help="run the web study (FastAPI under uvicorn)")
@@ -98,8 +266,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, help="port (default 8000)")
     p.add_argument("--db", help="database URL (default sqlite:///var/airloc.sqlite)")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument("--agent-threads", type=int, default=1,
+                   help="torch threads for the agents' worker (default 1: the web requests keep a core)")
     p.set_defaults(func=cmd_serve)
 
-    st = sub.add_parser("study", help="study definitions: check, list, screenshot")
+    st = sub.add_parser("study", help="studies: check, list, open, close, export, report, password, screenshot")
     ssub = st.add_subparsers(dest="study_cmd", required=True)
     register_study_commands(ssub)

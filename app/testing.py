@@ -98,3 +98,64 @@ def build_test_dataset(root: Path, sizes: tuple[tuple[int, int], ...] = ((1020, 
     out = Path(root) / "prepared"
     build_dataset(out, "testdata", sources, info, ImportOptions(fractions=fractions), progress=False)
     return PreparedDataset.open(out)
+
+
+# ---- the researcher area (issue 5) ------------------------------------------------------------
+TEST_PASSWORD = "correct horse battery staple"
+
+
+def researcher_client(app, password: str = TEST_PASSWORD, base_url: str = "http://testserver"):
+    """A TestClient logged in to the researcher area; returns (client, csrf token)."""
+    import re
+    import warnings
+
+    warnings.filterwarnings("ignore", message=".*httpx.*")
+    from fastapi.testclient import TestClient
+
+    c = TestClient(app, base_url=base_url)
+    page = c.get("/researcher/login")
+    token = re.search(r'name="login_token" value="([^"]+)"', page.text).group(1)
+    r = c.post("/researcher/login", data={"login_token": token, "username": "researcher", "password": password,
+                                          "next": "/researcher"}, follow_redirects=False)
+    if r.status_code != 303:
+        raise RuntimeError(f"researcher login failed: {r.status_code} {r.text[:200]}")
+    return c, csrf_of(c.get("/researcher").text)
+
+
+def csrf_of(html: str) -> str:
+    import re
+
+    return re.search(r'<meta name="csrf-token" content="([^"]+)"', html).group(1)
+
+
+def agent_checkpoint(path: Path, seed: int = 0, **config) -> Path:
+    """An untrained AiRLoc checkpoint (seeded weights): enough for the mechanics of the model server."""
+    import torch
+
+    from model import checkpoint
+    from model.nets.policy import AgentConfig, AirLocPolicy
+
+    torch.manual_seed(seed)
+    cfg = AgentConfig(**config)
+    return checkpoint.save(path, "agent", cfg, AirLocPolicy(cfg).state_dict())
+
+
+def agents_toml(specs: list[str], run_on_start: bool = False, eval_list: bool = True, seed: int = 0) -> str:
+    listed = ", ".join(f'"{s}"' for s in specs)
+    return (f"\n[agents]\ncompare = [{listed}]\nrun_on_start = {str(run_on_start).lower()}\n"
+            f"eval_list = {str(eval_list).lower()}\nseed = {seed}\n")
+
+
+def wait_for_agents(runner, study_id: str, timeout: float = 60.0) -> None:
+    """Until every agent job of the study has finished (raises on a failed job or a timeout)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        jobs = runner.jobs_for(study_id)
+        failed = [j for j in jobs if j.status == "failed"]
+        if failed:
+            raise RuntimeError(f"agent job failed: {failed[0].to_dict()}")
+        if all(j.status == "done" for j in jobs):
+            return
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"agents still running: {[j.to_dict() for j in jobs]}")
+        time.sleep(0.05)
