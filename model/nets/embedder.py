@@ -12,7 +12,8 @@ Module names follow the original release so that its weights map key for key.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -74,3 +75,60 @@ class PairEmbedder(nn.Module):
     def forward(self, current: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(hidden [B, latent], logits [B, n_out]) for a batch of (current, goal) patch pairs."""
         return self.fuse(*self.stage1(current, goal))
+
+
+@dataclass(frozen=True)
+class EmbedderModelConfig:
+    """A trained pair network as its checkpoint holds it: the network and how patches are fed to it.
+
+    Used for the pretrained embedder (kind "embedder", n_out = 8) and the Global baseline's
+    relative-offset classifier (kind "global", n_out = one class per offset of the grid)."""
+
+    net: EmbedderConfig = field(default_factory=EmbedderConfig)
+    norm_mean: tuple[float, ...] = (0.5, 0.5, 0.5)   # per RGB channel, of the training split
+    norm_std: tuple[float, ...] = (0.25, 0.25, 0.25)
+    seg: str = "none"               # "gt": the 4th input channel is the building mask (0/1)
+    off_area_fill: tuple[float, ...] = (0.0, 0.0, 0.0)   # RGB in [0, 1] shown off the area
+    grid_rows: int = 5
+    grid_cols: int = 5
+    grid_gap: int = 4
+
+    def __post_init__(self):
+        if self.seg not in ("none", "gt"):
+            raise ValueError(f"an embedder's segmentation channel is 'none' or 'gt', not {self.seg!r}")
+        want = 4 if self.seg == "gt" else 3
+        if self.net.in_channels != want:
+            raise ValueError(f"seg={self.seg!r} needs {want} input channels, not {self.net.in_channels}")
+
+    def prepare(self, rgb: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """[B, 3, P, P] in [0, 1] (+ [B, 1, P, P] 0/1 mask) -> the network's input."""
+        mean = torch.tensor(self.norm_mean, dtype=rgb.dtype).view(1, -1, 1, 1)
+        std = torch.tensor(self.norm_std, dtype=rgb.dtype).view(1, -1, 1, 1)
+        x = (rgb - mean) / std
+        if self.seg == "gt":
+            if mask is None:
+                raise ValueError("this network needs ground-truth building masks (seg='gt')")
+            x = torch.cat([x, mask.to(x.dtype)], 1)
+        return x
+
+
+def relative_offsets(rows: int, cols: int) -> list[tuple[int, int]]:
+    """The Global baseline's classes: every (d_row, d_col) != (0, 0) between two cells of a
+    rows x cols grid, in row-major order of the offset (80 for 5x5)."""
+    return [(dr, dc) for dr in range(-(rows - 1), rows) for dc in range(-(cols - 1), cols) if (dr, dc) != (0, 0)]
+
+
+def load_pair_network(path, kind: str | None = None) -> tuple[PairEmbedder, EmbedderModelConfig, dict]:
+    """A trained embedder or Global classifier from a product checkpoint: (net in eval mode, config, meta)."""
+    from model import checkpoint
+
+    ck = checkpoint.load(path)
+    want = (kind,) if kind else ("embedder", "global")
+    if ck["kind"] not in want:
+        raise checkpoint.CheckpointError(f"{path}: a {ck['kind']} checkpoint, not {' or '.join(want)}")
+    cfg = ck["config"]
+    if not isinstance(cfg, EmbedderModelConfig):
+        raise checkpoint.CheckpointError(f"{path}: config is a {type(cfg).__name__}, not an EmbedderModelConfig")
+    net = PairEmbedder(cfg.net)
+    net.load_state_dict(ck["state_dict"])
+    return net.eval(), cfg, {**ck["meta"], "kind": ck["kind"], "path": str(Path(path))}

@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from model.nets.embedder import EmbedderConfig, PairEmbedder
@@ -30,6 +31,10 @@ class AgentConfig:
     use_rgb: bool = True            # False: RGB input replaced by zeros
     residual: bool = True           # add the embedder's own logits to the head output
     logits_in_input: bool = True    # feed the embedder's logits to the recurrent core too
+    # How one move runs the LSTM: "fused" = nn.LSTM (bit-identical to the original release);
+    # "cell" = the gates written out (core_step), ~4x faster for one game on a CPU and what
+    # the product's REINFORCE trains with. Same weights either way; outputs equal to rounding.
+    lstm_step: str = "fused"
     freeze_embedder: bool = True
     seg: str = "none"               # "gt": ground-truth building mask as a 4th channel; "unet": predicted
     unet: UNetConfig | None = None
@@ -48,6 +53,8 @@ class AgentConfig:
         if self.embedder.in_channels != want:
             raise ValueError(f"seg={self.seg!r} needs an embedder with {want} input channels, "
                              f"not {self.embedder.in_channels}")
+        if self.lstm_step not in ("fused", "cell"):
+            raise ValueError(f"unknown lstm_step {self.lstm_step!r}: choose fused or cell")
         if self.use_position and self.position.dim != self.embedder.latent:
             raise ValueError(f"position encoding has {self.position.dim} dims but the embedding {self.embedder.latent}")
 
@@ -88,6 +95,11 @@ class AirLocPolicy(nn.Module):
 
         Takes [B, ...] for one step or [B, T, ...] for whole sequences (training)."""
         seq = e.dim() == 3
+        if not seq and self.cfg.lstm_step == "cell":
+            cell_state = None if state is None else (state[0][0], state[1][0])
+            logits, head, cell_state = self.core_step(e, l, position, cell_state)
+            state = None if cell_state is None else (cell_state[0][None], cell_state[1][None])
+            return logits, head, state
         if not seq:
             e, l, position = e[:, None], l[:, None], position[:, None]
         B, T = e.shape[:2]
@@ -105,6 +117,33 @@ class AirLocPolicy(nn.Module):
         if not seq:
             logits, head = logits[:, 0], head[:, 0]
         return logits, head, state
+
+    def core_step(self, e: torch.Tensor, l: torch.Tensor, position: torch.Tensor, state=None):
+        """One move of a batch, as `core` on [B, ...] inputs, with the LSTM cell written out.
+
+        The training rollouts' fast path: a fused single-layer LSTM is slow to backpropagate
+        one step at a time on a CPU. Same weights and gates as `core` (equal to float rounding);
+        `state` is (h, c), each [B, hidden], or None at the start of a game."""
+        x = e
+        if self.cfg.use_position:
+            x = x + encode(position, self.cfg.position)
+        if self.cfg.logits_in_input:
+            x = torch.cat([x, l], -1)
+        if self.cfg.use_lstm:
+            r = self.rnn
+            if state is None:
+                z = x.new_zeros(len(x), self.cfg.hidden)
+                state = (z, z)
+            h, c = state
+            gates = F.linear(x, r.weight_ih_l0, r.bias_ih_l0) + F.linear(h, r.weight_hh_l0, r.bias_hh_l0)
+            i, f, g, o = gates.chunk(4, 1)   # PyTorch's gate order
+            c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+            h = torch.sigmoid(o) * torch.tanh(c)
+            state = (h, c)
+        else:
+            h = self.ff(x)
+        head = self.fc(h)
+        return (head + l if self.cfg.residual else head), head, state
 
     def step(self, cur, goal, position, state=None, cur_mask=None, goal_mask=None):
         e, l = self.embed(cur, goal, cur_mask, goal_mask)

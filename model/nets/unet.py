@@ -7,7 +7,7 @@ base, 2 base, .., 16 base (base 4 in the original release; names follow it).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import nn
@@ -87,3 +87,14 @@ class UNet(nn.Module):
     def predict_mask(self, x: torch.Tensor) -> torch.Tensor:
         """[B, C, P, P] normalised RGB -> [B, 1, P, P] 0/1 building mask (argmax of the classes)."""
         return self(x).argmax(1, keepdim=True).float()
+
+
+@dataclass(frozen=True)
+class SegModelConfig:
+    """A trained U-Net as its checkpoint (kind "unet") holds it: the network and its input
+    normalisation (the agent that uses it must normalise the same way)."""
+
+    net: UNetConfig = field(default_factory=UNetConfig)
+    norm_mean: tuple[float, ...] = (0.5, 0.5, 0.5)
+    norm_std: tuple[float, ...] = (0.25, 0.25, 0.25)
+    building_class: str = "building"

@@ -1,0 +1,99 @@
+"""Wall time of the full training pipeline on the shared Dubai data; prints JSON.
+
+    python benchmarks/pipeline.py [--dataset dubai] [--embedder-iters N] [--agent-iters N] [--quick]
+
+Stage 1 pretrains the embedder, stage 2 trains the AiRLoc agent with REINFORCE on it, with
+the committed schedule (the defaults of `airloc train embedder` / `airloc train agent`, the
+same commands that made checkpoints/dubai/, see docs/training.md), from scratch: no cached
+embeddings are reused (the agent stage's time includes building them). Runs go to a fresh
+folder under runs/bench-pipeline/. The dataset is datasets/dubai, imported from
+../shared/data/dubai first if it is missing. Targets: the whole pipeline <= 60 min on this
+2-core machine (the original research code: ~75 h for its schedule, 0.77 embedder it/s and
+0.185 REINFORCE it/s measured on this CPU). The machine is shared: load averages are printed.
+--quick runs a few iterations of each stage only (a smoke test of the script, not a timing).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from model import checkpoint  # noqa: E402
+from model.train import embedder as emb_train  # noqa: E402
+from model.train import reinforce  # noqa: E402
+
+
+def ensure_dubai(name: str) -> Path:
+    from model.paths import resolve_dataset
+
+    p = resolve_dataset(name)
+    if (p / "manifest.json").exists():
+        return p
+    from model.data import importers
+    from model.data.prepare import build_dataset
+
+    src = ROOT.parent / "shared" / "data" / "dubai"
+    if not src.exists():
+        raise SystemExit(f"no dataset {p} and no {src} to import it from")
+    sources, info = importers.dubai(src)
+    build_dataset(p, "dubai", sources, info, progress=True)
+    return p
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--dataset", default="dubai")
+    ap.add_argument("--embedder-iters", type=int, default=emb_train.EmbedderArgs.iters)
+    ap.add_argument("--agent-iters", type=int, default=reinforce.ReinforceArgs.iters)
+    ap.add_argument("--quick", action="store_true", help="a few iterations per stage (smoke test)")
+    ap.add_argument("--progress", action="store_true", help="show progress bars (stderr)")
+    a = ap.parse_args()
+    if a.quick:
+        a.embedder_iters, a.agent_iters = 20, 20
+    ds = ensure_dubai(a.dataset)
+    out = ROOT / "runs" / "bench-pipeline"
+    shutil.rmtree(out, ignore_errors=True)
+    load0 = os.getloadavg()
+
+    t0 = time.perf_counter()
+    e_args = emb_train.EmbedderArgs(str(ds), iters=a.embedder_iters, run=str(out / "embedder"),
+                                    val_every=max(a.embedder_iters // 8, 1), save_every=max(a.embedder_iters // 4, 1))
+    emb = emb_train.train(e_args, progress=a.progress)
+    t1 = time.perf_counter()
+    r_args = reinforce.ReinforceArgs(str(ds), str(emb), iters=a.agent_iters, run=str(out / "agent"),
+                                     cache_dir="off", val_every=max(a.agent_iters // 12, 1),
+                                     save_every=max(a.agent_iters // 4, 1))
+    agent = reinforce.train(r_args, progress=a.progress)
+    t2 = time.perf_counter()
+
+    e_log = [json.loads(x) for x in (out / "embedder" / "log.jsonl").read_text().splitlines()]
+    r_log = [json.loads(x) for x in (out / "agent" / "log.jsonl").read_text().splitlines()]
+    e_train_s = e_log[-1]["wall_s"]            # the training loop alone (no data loading)
+    r_train_s = r_log[-1]["wall_s"]            # the REINFORCE loop alone (no cache building)
+    print(json.dumps({
+        "benchmark": "pipeline: embedder pretraining + REINFORCE on the Dubai train split",
+        "dataset": str(ds), "quick": a.quick,
+        "embedder": {"iters": a.embedder_iters, "batch": e_args.batch, "threads": e_args.threads,
+                     "wall_s": round(t1 - t0, 1), "loop_it_per_s": round(a.embedder_iters / e_train_s, 2),
+                     "best_val_acc": round(checkpoint.load(emb)["meta"]["val_acc"], 4)},
+        "agent": {"iters": a.agent_iters, "batch": r_args.batch, "threads": r_args.threads,
+                  "wall_s": round(t2 - t1, 1), "cache_and_setup_s": round(t2 - t1 - r_train_s, 1),
+                  "loop_it_per_s": round(a.agent_iters / r_train_s, 2),
+                  "best_val_success": round(checkpoint.load(agent)["meta"]["val_success"], 4)},
+        "total_wall_s": round(t2 - t0, 1), "total_wall_min": round((t2 - t0) / 60, 2), "target_min": 60,
+        "original_code_estimate_h": 75,
+        "load_avg_before": [round(x, 2) for x in load0], "load_avg_after": [round(x, 2) for x in os.getloadavg()],
+    }, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Training: embedder pretraining, REINFORCE, the Global classifier, the U-Net."""

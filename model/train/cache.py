@@ -1,0 +1,139 @@
+"""Embeddings for REINFORCE: cached once when the embedder is frozen, computed live when not.
+
+A frozen embedder sees only a finite set of inputs in training: a (current, goal) pair of patches
+of one area under one flip, where the current cell is any grid cell or off the area (the fill
+patch) and the goal is any grid cell. So its (hidden, logits) are computed once for every such
+pair of every area and flip, and a rollout step becomes a table lookup by BatchedEnv's bank
+indices. Early fusion keeps this cheap: stage 1 runs once per patch, only stage 2 per pair.
+
+For 153 areas x 4 flips x 26 x 25 pairs that is ~400k pairs (~420 MB in float32), built in
+about a minute on two cores; REINFORCE then runs only the LSTM and the head.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from model.io import atomic_write_bytes
+
+from model.env.batched import BatchedEnv
+from model.nets.policy import AirLocPolicy
+
+
+def flip_patches(p: torch.Tensor, flip: int) -> torch.Tensor:
+    """Flip code 0..3 applied to [..., P, P] patches, as BatchedEnv and patch_at do."""
+    if flip & 1:
+        p = p.flip(-1)
+    if flip & 2:
+        p = p.flip(-2)
+    return p
+
+
+@dataclass
+class EmbeddingCache:
+    hidden: torch.Tensor    # [N areas, F flips, n_cells + 1 (current, last = off-area), n_cells (goal), latent]
+    logits: torch.Tensor    # [N, F, n_cells + 1, n_cells, n_out]
+
+    def lookup(self, area: torch.Tensor, flip: torch.Tensor, cur: torch.Tensor, goal: torch.Tensor):
+        return self.hidden[area, flip, cur, goal], self.logits[area, flip, cur, goal]
+
+    def nbytes(self) -> int:
+        return self.hidden.numel() * self.hidden.element_size() + self.logits.numel() * self.logits.element_size()
+
+
+@torch.no_grad()
+def build_cache(policy: AirLocPolicy, bank: torch.Tensor, mask_bank: torch.Tensor | None = None,
+                flips: int = 4, progress: bool = True) -> EmbeddingCache:
+    """(hidden, logits) of policy's embedder for every (current bank index, goal cell) pair of
+    every area in `bank` ([N, n_cells + 1, 3, P, P], see model/env/batched.py) and flip code < flips."""
+    was_training = policy.training
+    policy.eval()
+    N, n1 = bank.shape[:2]
+    n = n1 - 1
+    emb = policy.patch_emb
+    cur_i = torch.arange(n1).repeat_interleave(n)     # pair k = (cur_i[k], goal_i[k]), row-major in (cur, goal)
+    goal_i = torch.arange(n).repeat(n1)
+    hidden = torch.empty(N, flips, n1, n, emb.cfg.latent)
+    logits = torch.empty(N, flips, n1, n, emb.cfg.n_out)
+    for a in tqdm(range(N), desc="cache embeddings", disable=not progress, unit="area"):
+        for f in range(flips):
+            raw = flip_patches(bank[a], f)
+            m = flip_patches(mask_bank[a], f) if mask_bank is not None else None
+            x = policy.prepare(raw, m)
+            s1c, s1g = emb.stage1(x, x[:n])
+            cl = torch.channels_last   # 2-3x faster convolutions on a CPU; same values to rounding
+            h, lg = emb.fuse(s1c[cur_i].contiguous(memory_format=cl), s1g[goal_i].contiguous(memory_format=cl))
+            hidden[a, f] = h.view(n1, n, -1)
+            logits[a, f] = lg.view(n1, n, -1)
+    policy.train(was_training)
+    return EmbeddingCache(hidden, logits)
+
+
+def cache_key(policy: AirLocPolicy, bank: torch.Tensor, mask_bank: torch.Tensor | None, flips: int) -> str:
+    """What the cached values depend on: the patches, the embedder (and U-Net) weights, how
+    patches are prepared, and the flips."""
+    h = hashlib.sha256()
+    c = policy.cfg
+    h.update(repr((c.norm_mean, c.norm_std, c.seg, c.use_rgb, c.embedder, c.unet, flips)).encode())
+    tensors = [bank] + ([mask_bank] if mask_bank is not None else [])
+    sd = policy.state_dict()
+    tensors += [sd[k] for k in sorted(sd) if k.startswith(("patch_emb.", "seg_net."))]
+    for t in tensors:
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.detach().contiguous().numpy().tobytes())
+    return h.hexdigest()[:24]
+
+
+def cached_embeddings(policy: AirLocPolicy, bank: torch.Tensor, mask_bank: torch.Tensor | None, flips: int,
+                      folder: Path | None, progress: bool = True) -> EmbeddingCache:
+    """build_cache, kept in `folder` (e.g. runs/cache) so that runs sharing an embedder share it."""
+    if folder is None:
+        return build_cache(policy, bank, mask_bank, flips, progress)
+    path = Path(folder) / f"embeddings-{cache_key(policy, bank, mask_bank, flips)}.pt"
+    if path.exists():
+        d = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        return EmbeddingCache(d["hidden"], d["logits"])
+    cache = build_cache(policy, bank, mask_bank, flips, progress)
+    buf = io.BytesIO()
+    torch.save({"hidden": cache.hidden, "logits": cache.logits}, buf)
+    atomic_write_bytes(path, buf.getvalue())
+    return cache
+
+
+class CachedEmbedder:
+    """Embeddings of a BatchedEnv's current state by lookup (frozen embedder)."""
+
+    def __init__(self, cache: EmbeddingCache):
+        self.cache = cache
+
+    def reset(self, env: BatchedEnv) -> None:
+        self.goal_index = env.cell_index(env.goal)
+
+    def __call__(self, env: BatchedEnv):
+        return self.cache.lookup(env.area, env.flip, env.cell_index(env.pos), self.goal_index)
+
+
+class LiveEmbedder:
+    """Embeddings computed on the fly (fine-tuning): the goal's stage 1 once per game, the
+    current patch's stage 1 and the fusion at every move."""
+
+    def __init__(self, policy: AirLocPolicy, with_masks: bool):
+        self.policy, self.with_masks = policy, with_masks
+
+    def _masks(self, env: BatchedEnv):
+        return env.mask_patches() if self.with_masks else (None, None)
+
+    def reset(self, env: BatchedEnv) -> None:
+        _, gm = self._masks(env)
+        self.s1_goal = self.policy.patch_emb.goal_double_conv1(self.policy.prepare(env.goal_patches(), gm))
+
+    def __call__(self, env: BatchedEnv):
+        cm, _ = self._masks(env)
+        s1_cur = self.policy.patch_emb.start_double_conv1(self.policy.prepare(env.patches(), cm))
+        return self.policy.patch_emb.fuse(s1_cur, self.s1_goal)

@@ -1,0 +1,181 @@
+"""Pretrain the pair patch embedder: which of the 8 neighbours is the goal patch? (`airloc train embedder`)
+
+Self-supervised on the training split: a batch of (current, goal) pairs one grid stride apart
+in a random direction, cut at random pixel positions (see model/train/data.py), randomly
+flipped; cross-entropy on the direction; Adam. Validation accuracy is measured on every
+grid-aligned neighbour pair of the validation split's areas (no flips), and the checkpoint
+with the best validation accuracy is kept. The same loop trains the Global baseline's
+relative-offset classifier (model/train/global_offsets.py) with other classes and validation.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from model import checkpoint
+from model.data.dataset import PreparedDataset
+from model.env.grid import ACTIONS
+from model.nets.embedder import EmbedderConfig, EmbedderModelConfig, PairEmbedder, load_pair_network
+from model.paths import resolve_dataset
+from model.train.data import PairSampler, SplitData, channel_stats, grid_pairs, load_split
+from model.train.runs import Run, StopFlag, command_line, default_run_dir
+
+
+@dataclass
+class EmbedderArgs:
+    dataset: str                   # prepared dataset (name under datasets/ or a path)
+    seg: str = "none"              # "gt": 4th input channel = ground-truth building mask
+    iters: int = 4000              # optimiser steps
+    batch: int = 256               # pairs per step
+    lr: float = 1e-3               # Adam
+    offsets: str = "any"           # "any": pairs at any pixel position; "grid": grid cells only
+    flips: bool = True             # random flips (both patches and the label) as augmentation
+    val_every: int = 250
+    save_every: int = 500          # resumable state every this many steps
+    seed: int = 0
+    threads: int = 2               # torch intra-op threads
+    run: str = ""                  # run folder (default runs/embedder-<dataset>[-seg])
+    out: str = ""                  # also copy the best checkpoint here
+
+
+def neighbour_offsets() -> list[tuple[int, int]]:
+    """The 8 classes, in the action order: class k means the goal is one move `k` away."""
+    return list(ACTIONS)
+
+
+def init_weights(net: PairEmbedder) -> None:
+    """He initialisation (zero biases, a small output layer). With PyTorch's default init the
+    activations shrink layer by layer and the 8-way loss sits at chance (ln 8) for many
+    hundreds of steps before it starts to fall; with this one it falls within a few hundred."""
+    for m in net.modules():
+        if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear)):
+            torch.nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+            torch.nn.init.zeros_(m.bias)
+    torch.nn.init.normal_(net.fc_out.weight, std=0.01)
+
+
+def accuracy_on(net: PairEmbedder, cfg: EmbedderModelConfig, pairs, batch: int = 2048) -> dict:
+    cur, goal, label, cm, gm = pairs
+    correct, loss = 0, 0.0
+    with torch.no_grad():
+        for i in range(0, len(label), batch):
+            s = slice(i, i + batch)
+            _, logits = net(cfg.prepare(cur[s], cm[s] if cm is not None else None),
+                            cfg.prepare(goal[s], gm[s] if gm is not None else None))
+            correct += int((logits.argmax(1) == label[s]).sum())
+            loss += float(F.cross_entropy(logits, label[s], reduction="sum"))
+    return {"val_acc": correct / len(label), "val_loss": loss / len(label)}
+
+
+def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weights: torch.Tensor | None,
+                          validate: Callable[[PairEmbedder, EmbedderModelConfig, SplitData], dict],
+                          resume: bool = False, overwrite: bool = False, progress: bool = True,
+                          init_from: str = "") -> Path:
+    """The shared loop. Returns the path of the best checkpoint (by validation `val_acc`).
+    `init_from`: start from another pair network's weights (all but the output layer)."""
+    torch.set_num_threads(args.threads)
+    ds = PreparedDataset.open(resolve_dataset(args.dataset))
+    train = load_split(ds, "train", with_masks=args.seg == "gt")
+    val = load_split(ds, "val", with_masks=args.seg == "gt")
+    g = ds.grid
+    mean, std = channel_stats(train.areas)
+    cfg = EmbedderModelConfig(net=EmbedderConfig(in_channels=4 if args.seg == "gt" else 3, patch=g.patch,
+                                                 n_out=len(offsets)),
+                              norm_mean=mean, norm_std=std, seg=args.seg,
+                              grid_rows=g.rows, grid_cols=g.cols, grid_gap=g.gap)
+    run_dir = Path(args.run) if args.run else default_run_dir(kind, ds.name, "seg" if args.seg == "gt" else "")
+    run, state = Run.start(run_dir, args, resume=resume, overwrite=overwrite)
+
+    torch.manual_seed(args.seed)
+    net = PairEmbedder(cfg.net)
+    init_weights(net)
+    if init_from:
+        other, ocfg, _ = load_pair_network(init_from)
+        if ocfg.net.in_channels != cfg.net.in_channels or ocfg.norm_mean != cfg.norm_mean:
+            raise ValueError(f"{init_from} takes other inputs (channels or normalisation) than this run")
+        net.load_state_dict({k: v for k, v in other.state_dict().items() if not k.startswith("fc_out.")}, strict=False)
+    opt = torch.optim.Adam(net.parameters(), lr=args.lr)
+    gen = torch.Generator().manual_seed(args.seed)
+    sampler = PairSampler(train, offsets, weights, aligned=args.offsets == "grid", flips=args.flips)
+    it, best, wall = 0, -1.0, 0.0
+    if state is not None:
+        net.load_state_dict(state["net"])
+        opt.load_state_dict(state["opt"])
+        gen.set_state(state["rng"])
+        it, best, wall = state["iter"], state["best"], state["wall_s"]
+        run.truncate_log(it)
+
+    meta = {"dataset": ds.name, "dataset_hash": ds.hash, "split": "train", "command": command_line(),
+            "train_args": asdict(args), "run": str(run.path)}
+
+    def save(name: str, extra: dict) -> Path:
+        return checkpoint.save(run.path / name, kind, cfg, net.state_dict(), {**meta, **extra})
+
+    def save_state():
+        run.save_state({"net": net.state_dict(), "opt": opt.state_dict(), "rng": gen.get_state(),
+                        "iter": it, "best": best, "wall_s": wall})
+
+    if it == 0:   # the untrained start, for the curve
+        run.log({"iter": 0, **validate(net.eval(), cfg, val), "wall_s": 0.0})
+        net.train()
+    bar = tqdm(total=args.iters, initial=it, desc=f"train {kind}", disable=not progress, unit="it")
+    t0 = time.perf_counter() - wall
+    with StopFlag() as stop:
+        while it < args.iters:
+            if stop.requested:
+                wall = time.perf_counter() - t0
+                save_state()
+                bar.close()
+                print(f"interrupted at iteration {it}; continue with --resume (run {run.path})")
+                raise KeyboardInterrupt
+            cur, goal, label, cm, gm = sampler.sample(args.batch, gen)
+            cl = torch.channels_last   # 2x faster convolutions on a CPU
+            _, logits = net(cfg.prepare(cur, cm).contiguous(memory_format=cl),
+                            cfg.prepare(goal, gm).contiguous(memory_format=cl))
+            loss = F.cross_entropy(logits, label)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            it += 1
+            bar.update(1)
+            if it % args.val_every == 0 or it == args.iters:
+                net.eval()
+                v = validate(net, cfg, val)
+                net.train()
+                wall = time.perf_counter() - t0
+                rec = {"iter": it, "loss": loss.item(), "train_acc": float((logits.detach().argmax(1) == label).float().mean()),
+                       **v, "wall_s": round(wall, 1)}
+                run.log(rec)
+                bar.set_postfix(loss=f"{rec['loss']:.3f}", val=f"{v['val_acc']:.3f}")
+                if v["val_acc"] > best:
+                    best = v["val_acc"]
+                    save("best.pt", {"iter": it, **v, "wall_s": round(wall, 1)})
+            if it % args.save_every == 0 or it == args.iters:
+                wall = time.perf_counter() - t0
+                save_state()
+    bar.close()
+    save("final.pt", {"iter": it, "wall_s": round(wall, 1)})
+    best_path = run.path / "best.pt"
+    if args.out:
+        ck = checkpoint.load(best_path)
+        checkpoint.save(args.out, kind, ck["config"], ck["state_dict"], ck["meta"])
+    return best_path
+
+
+def train(args: EmbedderArgs, resume: bool = False, overwrite: bool = False, progress: bool = True) -> Path:
+    offsets = neighbour_offsets()
+    cache: dict = {}
+
+    def validate(net, cfg, val):
+        if "pairs" not in cache:   # every grid-aligned neighbour pair of every validation area
+            cache["pairs"] = grid_pairs(val, offsets)
+        return accuracy_on(net, cfg, cache["pairs"])
+
+    return train_pair_classifier(args, "embedder", offsets, None, validate, resume, overwrite, progress)

@@ -1,0 +1,347 @@
+"""Train the AiRLoc agent with REINFORCE (`airloc train agent`), CleanRL style: read top to bottom.
+
+One iteration: draw a batch of games on the training split (area, start and goal uniform at a
+uniform difficulty, random flip), play them all at once with the current stochastic policy in
+the batched environment, compute the discounted returns, normalise them within the batch per
+distance group, and take one Adam step on -sum(log pi(a_t | s_t) * normalised return) / #moves.
+
+Return normalisation (the thesis's variance reduction; our exact definition):
+  G[b, t] = sum_{k >= t} gamma^(k - t) r[b, k] over the moves game b actually made (t < n_b).
+  Group key of (b, t): with norm_group="initial" (default) the game's initial Chebyshev distance
+  d_b = chebyshev(start_b, goal_b); with "current", the distance from the cell where move t was
+  chosen to the goal (what the original research code does).
+  Within each group g of the batch: G'[b, t] = (G[b, t] - mean_g) / std_g, mean and population
+  std over the group's moves; std_g = 0 (e.g. a group of one move) is replaced by 1.
+
+With a frozen embedder (the default) every embedding is looked up in a cache built once
+(model/train/cache.py); with --fine-tune the embedder runs live and is trained too.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from model import checkpoint
+from model.data.dataset import PreparedDataset
+from model.env.batched import BatchedEnv, patch_bank
+from model.env.grid import Grid
+from model.env.rewards import check_reward
+from model.nets.embedder import load_pair_network
+from model.nets.policy import AgentConfig, AirLocPolicy
+from model.nets.position import PositionConfig
+from model.paths import resolve_dataset, runs_dir
+from model.train.cache import CachedEmbedder, LiveEmbedder, cached_embeddings
+from model.train.data import load_split
+from model.train.runs import Run, StopFlag, command_line, default_run_dir
+
+
+@dataclass
+class ReinforceArgs:
+    dataset: str                    # prepared dataset (name under datasets/ or a path)
+    embedder: str                   # pretrained embedder checkpoint (kind "embedder")
+    unet: str = ""                  # U-Net checkpoint, for seg="unet"
+    reward: str = "simple"          # simple | complex | per_step (model/env/rewards.py)
+    iters: int = 6000               # REINFORCE iterations (one Adam step each)
+    batch: int = 64                 # episodes per iteration
+    lr: float = 1e-4                # Adam
+    gamma: float = 0.9
+    max_moves: int = 10             # T
+    entropy: float = 0.0            # entropy bonus coefficient (0: none, as the thesis)
+    norm_group: str = "initial"     # "initial" | "current" | "none" (see the module docstring)
+    difficulty: str = "uniform"     # "uniform": difficulty uniform, then a pair; "pairs": uniform over pairs
+    freeze_embedder: bool = True    # False: fine-tune the embedder (live embeddings, slower)
+    residual: bool = True
+    use_lstm: bool = True
+    use_position: bool = True
+    use_rgb: bool = True
+    logits_in_input: bool = True
+    seg: str = "none"               # none | gt | unet
+    off_area_fill: str = "black"    # "black" or "mean" (the training split's mean colour)
+    init: str = ""                  # start from this agent checkpoint's weights (e.g. to fine-tune it)
+    val_every: int = 250
+    save_every: int = 1000          # resumable state every this many iterations
+    seed: int = 0
+    threads: int = 1                # torch intra-op threads (1: small ops; robust on a busy machine)
+    cache_dir: str = ""             # where the frozen embedder's embeddings are kept ("": runs/cache; "off": nowhere)
+    name: str = "airloc"            # the agent's name in evaluation tables
+    run: str = ""                   # run folder (default runs/agent-<dataset>-<name>)
+    out: str = ""                   # also copy the best checkpoint here
+
+
+# -- returns and their normalisation ------------------------------------------------------------
+def discounted_returns(rewards: torch.Tensor, gamma: float) -> torch.Tensor:
+    """[B, T] rewards (0 after a game ended) -> [B, T] rewards-to-go."""
+    G = torch.zeros_like(rewards)
+    acc = torch.zeros(rewards.shape[0], dtype=rewards.dtype)
+    for t in range(rewards.shape[1] - 1, -1, -1):
+        acc = rewards[:, t] + gamma * acc
+        G[:, t] = acc
+    return G
+
+
+def normalise_returns(G: torch.Tensor, valid: torch.Tensor, group: torch.Tensor) -> torch.Tensor:
+    """Standardise G within each group over the valid moves; `group` is [B] or [B, T]."""
+    if group.dim() == 1:
+        group = group[:, None].expand_as(G)
+    out = torch.zeros_like(G)
+    for g in torch.unique(group[valid]):
+        sel = valid & (group == g)
+        x = G[sel]
+        std = x.std(unbiased=False) if len(x) > 1 else torch.tensor(0.0)
+        out[sel] = (x - x.mean()) / (std if std > 0 else 1.0)
+    return out
+
+
+# -- games --------------------------------------------------------------------------------------
+class GameSampler:
+    """Random training games: area, start, goal (uniform pair at a uniform difficulty, or uniform
+    over all pairs) and flip, drawn from one torch.Generator (saved for resume)."""
+
+    def __init__(self, grid: Grid, n_areas: int, mode: str = "uniform"):
+        if mode not in ("uniform", "pairs"):
+            raise ValueError(f"unknown difficulty sampling {mode!r}: choose uniform or pairs")
+        self.n_areas, self.mode = n_areas, mode
+        by_d = [torch.tensor([s + g for s, g in grid.pairs_at_distance(d)]) for d in range(1, grid.max_distance + 1)]
+        self.counts = torch.tensor([len(p) for p in by_d])
+        self.pairs = torch.zeros(len(by_d), int(self.counts.max()), 4, dtype=torch.long)
+        for i, p in enumerate(by_d):
+            self.pairs[i, :len(p)] = p
+        self.all_pairs = torch.cat(by_d)
+
+    def sample(self, n: int, gen: torch.Generator):
+        area = torch.randint(self.n_areas, (n,), generator=gen)
+        if self.mode == "uniform":
+            d = torch.randint(len(self.counts), (n,), generator=gen)
+            k = (torch.rand(n, generator=gen, dtype=torch.float64) * self.counts[d]).long()
+            sg = self.pairs[d, k]
+        else:
+            sg = self.all_pairs[torch.randint(len(self.all_pairs), (n,), generator=gen)]
+        flip = torch.randint(4, (n,), generator=gen)
+        return area, sg[:, :2], sg[:, 2:], flip
+
+
+# -- playing a batch ----------------------------------------------------------------------------
+def rollout(policy: AirLocPolicy, env: BatchedEnv, embed, gen: torch.Generator | None, greedy: bool = False):
+    """Play the games env was reset with to the end. Returns per-move tensors [B, T]:
+    logp (of the move taken), entropy, reward, valid (the game was still on), dist (to the goal
+    where the move was chosen); and success [B]."""
+    B, T = len(env.area), env.max_moves
+    logps, ents, rews, valids, dists = [], [], [], [], []
+    embed.reset(env)
+    state = None
+    for _ in range(T):
+        if env.done.all():
+            break
+        e, l = embed(env)
+        logits, _, state = policy.core_step(e, l, env.pos, state)
+        logp_all = F.log_softmax(logits, -1)
+        if greedy:
+            a = logits.argmax(-1)
+        else:
+            a = torch.multinomial(logp_all.detach().exp(), 1, generator=gen)[:, 0]
+        dists.append((env.pos - env.goal).abs().max(1).values)
+        r, _, _, active = env.step(a)
+        logps.append(logp_all.gather(1, a[:, None])[:, 0])
+        ents.append(-(logp_all.exp() * logp_all).sum(-1))
+        rews.append(r)
+        valids.append(active)
+    st = lambda xs: torch.stack(xs, 1)  # noqa: E731
+    return {"logp": st(logps), "entropy": st(ents), "reward": st(rews), "valid": st(valids),
+            "dist": st(dists), "success": env.success.clone()}
+
+
+@torch.no_grad()
+def evaluate(policy: AirLocPolicy, env: BatchedEnv, embed, games) -> dict:
+    """Deterministic (argmax) success on a fixed game list: {'val_success', 'val_success_d1', ...}."""
+    area, start, goal = games
+    env.reset(area, start, goal)
+    out = rollout(policy, env, embed, None, greedy=True)
+    d = env.difficulty
+    res = {"val_success": float(out["success"].float().mean()),
+           "val_moves": float(out["valid"].sum(1).float().mean())}
+    for k in torch.unique(d).tolist():
+        res[f"val_success_d{k}"] = float(out["success"][d == k].float().mean())
+    return res
+
+
+def val_games(ds: PreparedDataset, split_indices: list[int], max_moves: int):
+    local = {i: k for k, i in enumerate(split_indices)}
+    games = ds.games("val", max_moves)
+    area = torch.tensor([local[ds.index_of(g.area_id)] for g in games])
+    return area, torch.tensor([g.start for g in games]), torch.tensor([g.goal for g in games])
+
+
+# -- the agent's config from the pretrained parts -----------------------------------------------
+def agent_config(args: ReinforceArgs, grid: Grid):
+    net, ecfg, emeta = load_pair_network(args.embedder, "embedder")
+    want = "gt" if args.seg in ("gt", "unet") else "none"
+    if ecfg.seg != want:
+        raise ValueError(f"seg={args.seg!r} needs an embedder trained with seg={want!r}; "
+                         f"{args.embedder} has seg={ecfg.seg!r}")
+    unet_cfg, unet_sd = None, None
+    if args.seg == "unet":
+        if not args.unet:
+            raise ValueError("seg='unet' needs --unet CHECKPOINT (train one with `airloc train unet`)")
+        ck = checkpoint.load(args.unet)
+        if ck["kind"] != "unet":
+            raise checkpoint.CheckpointError(f"{args.unet}: a {ck['kind']} checkpoint, not a unet")
+        if any(abs(a - b) > 1e-6 for a, b in zip(ck["config"].norm_mean + ck["config"].norm_std,
+                                                  ecfg.norm_mean + ecfg.norm_std)):
+            raise ValueError(f"{args.unet} normalises its input differently from {args.embedder}; "
+                             f"train both on the same dataset")
+        unet_cfg, unet_sd = ck["config"].net, ck["state_dict"]
+    if args.off_area_fill not in ("black", "mean"):
+        raise ValueError(f"unknown off-area fill {args.off_area_fill!r}: choose black or mean")
+    fill = (0.0, 0.0, 0.0) if args.off_area_fill == "black" else tuple(ecfg.norm_mean)
+    cfg = AgentConfig(embedder=ecfg.net,
+                      position=PositionConfig(dim=ecfg.net.latent, stride=grid.stride, patch=grid.patch),
+                      use_lstm=args.use_lstm, use_position=args.use_position, use_rgb=args.use_rgb,
+                      residual=args.residual, logits_in_input=args.logits_in_input,
+                      freeze_embedder=args.freeze_embedder, lstm_step="cell", seg=args.seg, unet=unet_cfg,
+                      norm_mean=ecfg.norm_mean, norm_std=ecfg.norm_std, off_area_fill=fill,
+                      grid_rows=grid.rows, grid_cols=grid.cols, grid_gap=grid.gap)
+    return cfg, net.state_dict(), unet_sd, emeta
+
+
+# -- training -----------------------------------------------------------------------------------
+def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, progress: bool = True) -> Path:
+    check_reward(args.reward)
+    if args.norm_group not in ("initial", "current", "none"):
+        raise ValueError(f"unknown return normalisation group {args.norm_group!r}: choose initial, current or none")
+    torch.set_num_threads(args.threads)
+    ds = PreparedDataset.open(resolve_dataset(args.dataset))
+    grid = ds.grid
+    cfg, emb_sd, unet_sd, emeta = agent_config(args, grid)
+    masks = cfg.seg == "gt"
+    run, state = Run.start(Path(args.run) if args.run else default_run_dir("agent", ds.name, args.name),
+                           args, resume=resume, overwrite=overwrite)
+
+    # The policy: pretrained embedder (and U-Net), fresh recurrent core and head.
+    torch.manual_seed(args.seed)
+    policy = AirLocPolicy(cfg)
+    policy.patch_emb.load_state_dict(emb_sd)
+    if unet_sd is not None:
+        policy.seg_net.load_state_dict(unet_sd)
+    if args.init:
+        ck = checkpoint.load(args.init)
+        if ck["kind"] != "agent":
+            raise checkpoint.CheckpointError(f"{args.init}: a {ck['kind']} checkpoint, not an agent")
+        policy.load_state_dict(ck["state_dict"])
+    frozen = ("seg_net.",) + (("patch_emb.",) if cfg.freeze_embedder else ())
+    params = [p for n, p in policy.named_parameters() if not n.startswith(frozen)]
+    opt = torch.optim.Adam(params, lr=args.lr)
+    gen = torch.Generator().manual_seed(args.seed)
+
+    # Environments over the training and validation areas, and their embeddings.
+    def env_for(split):
+        data = load_split(ds, split, with_masks=masks)
+        bank = patch_bank(data.areas, grid, cfg.off_area_fill)
+        mbank = patch_bank(data.masks, grid, (0.0,)) if masks else None
+        return data, BatchedEnv(bank, grid, args.max_moves, args.reward, mbank)
+
+    train_data, train_env = env_for("train")
+    val_data, val_env = env_for("val")
+    if cfg.freeze_embedder:
+        folder = None if args.cache_dir == "off" else Path(args.cache_dir or runs_dir() / "cache")
+        train_embed = CachedEmbedder(cached_embeddings(policy, train_env.bank, train_env.mask_bank, 4, folder, progress))
+        val_embed = CachedEmbedder(cached_embeddings(policy, val_env.bank, val_env.mask_bank, 1, folder, progress))
+    else:
+        train_embed = val_embed = LiveEmbedder(policy, masks)
+    games = GameSampler(grid, len(train_data.indices), args.difficulty)
+    vgames = val_games(ds, val_data.indices, args.max_moves)
+
+    it, best, wall = 0, -1.0, 0.0
+    if state is not None:
+        policy.load_state_dict(state["policy"])
+        opt.load_state_dict(state["opt"])
+        gen.set_state(state["rng"])
+        it, best, wall = state["iter"], state["best"], state["wall_s"]
+        run.truncate_log(it)
+
+    meta = {"name": args.name, "dataset": ds.name, "dataset_hash": ds.hash, "split": "train",
+            "command": command_line(), "train_args": asdict(args), "run": str(run.path),
+            "embedder": {k: emeta.get(k) for k in ("path", "dataset_hash", "command", "iter", "val_acc")}}
+    if emeta.get("dataset_hash") != ds.hash:
+        print(f"note: the embedder was trained on another dataset ({emeta.get('dataset')})")
+
+    def save(name: str, extra: dict) -> Path:
+        return checkpoint.save(run.path / name, "agent", cfg, policy.state_dict(), {**meta, **extra})
+
+    def save_state():
+        run.save_state({"policy": policy.state_dict(), "opt": opt.state_dict(), "rng": gen.get_state(),
+                        "iter": it, "best": best, "wall_s": wall})
+
+    def train_mode():
+        policy.train()
+        if policy.seg_net is not None:
+            policy.seg_net.eval()   # the U-Net is never trained here: keep its BatchNorm statistics
+
+    if it == 0:   # the untrained start, for the curve
+        policy.eval()
+        run.log({"iter": 0, **evaluate(policy, val_env, val_embed, vgames), "wall_s": 0.0})
+    stats = {"loss": 0.0, "success": 0.0, "return": 0.0, "entropy": 0.0, "n": 0}
+    bar = tqdm(total=args.iters, initial=it, desc="train agent", disable=not progress, unit="it")
+    t0 = time.perf_counter() - wall
+    train_mode()
+    with StopFlag() as stop:
+        while it < args.iters:
+            if stop.requested:
+                wall = time.perf_counter() - t0
+                save_state()
+                bar.close()
+                print(f"interrupted at iteration {it}; continue with --resume (run {run.path})")
+                raise KeyboardInterrupt
+            area, start, goal, flip = games.sample(args.batch, gen)
+            train_env.reset(area, start, goal, flip)
+            ro = rollout(policy, train_env, train_embed, gen)
+            valid = ro["valid"]
+            G = discounted_returns(ro["reward"], args.gamma)
+            if args.norm_group == "none":
+                A = G
+            else:
+                group = train_env.difficulty if args.norm_group == "initial" else ro["dist"]
+                A = normalise_returns(G, valid, group)
+            n_moves = valid.sum()
+            loss = -(ro["logp"] * A * valid).sum() / n_moves
+            if args.entropy:
+                loss = loss - args.entropy * (ro["entropy"] * valid).sum() / n_moves
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            it += 1
+            bar.update(1)
+            stats["loss"] += loss.item()
+            stats["success"] += float(ro["success"].float().mean())
+            stats["return"] += float(G[:, 0].mean())
+            stats["entropy"] += float((ro["entropy"].detach() * valid).sum() / n_moves)
+            stats["n"] += 1
+            if it % args.val_every == 0 or it == args.iters:
+                policy.eval()
+                v = evaluate(policy, val_env, val_embed, vgames)
+                train_mode()
+                wall = time.perf_counter() - t0
+                n = max(stats.pop("n"), 1)
+                rec = {"iter": it, **{f"train_{k}": round(s / n, 4) for k, s in stats.items()}, **v,
+                       "wall_s": round(wall, 1)}
+                stats = {k: 0.0 for k in stats} | {"n": 0}
+                run.log(rec)
+                bar.set_postfix(train=f"{rec['train_success']:.2f}", val=f"{v['val_success']:.3f}")
+                if v["val_success"] > best:
+                    best = v["val_success"]
+                    save("best.pt", {"iter": it, **v, "wall_s": round(wall, 1)})
+            if it % args.save_every == 0 or it == args.iters:
+                wall = time.perf_counter() - t0
+                save_state()
+    bar.close()
+    save("final.pt", {"iter": it, "wall_s": round(wall, 1)})
+    best_path = run.path / "best.pt"
+    if args.out:
+        ck = checkpoint.load(best_path)
+        checkpoint.save(args.out, "agent", ck["config"], ck["state_dict"], ck["meta"])
+    return best_path

@@ -1,0 +1,147 @@
+"""Train the small U-Net that predicts a patch's building mask (`airloc train unet`).
+
+The agent's optional segmentation channel (seg="unet") comes from this network, applied to
+each normalised 48 px patch. Training: random patch-sized crops of the training split's areas
+at any pixel position, flipped at random, with their ground-truth building masks;
+cross-entropy over {background, building}; Adam. Validation: building IoU and pixel accuracy
+on every grid patch of the validation split; the checkpoint with the best IoU is kept.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from model import checkpoint
+from model.data.dataset import PreparedDataset
+from model.nets.unet import SegModelConfig, UNet, UNetConfig
+from model.paths import resolve_dataset
+from model.train.data import channel_stats, crop, load_split
+from model.train.runs import Run, StopFlag, command_line, default_run_dir
+
+
+@dataclass
+class UNetArgs:
+    dataset: str
+    iters: int = 2000
+    batch: int = 64                # patches per step
+    lr: float = 1e-3               # Adam
+    base: int = 4                  # widths base .. 16 base (4: the original release's size)
+    flips: bool = True
+    val_every: int = 250
+    save_every: int = 500
+    seed: int = 0
+    threads: int = 2
+    run: str = ""
+    out: str = ""
+
+
+def normalise(x: torch.Tensor, cfg: SegModelConfig) -> torch.Tensor:
+    return (x - torch.tensor(cfg.norm_mean).view(1, -1, 1, 1)) / torch.tensor(cfg.norm_std).view(1, -1, 1, 1)
+
+
+def grid_patches(data, grid):
+    """Every grid patch of every area, with its mask: ([n, 3, P, P], [n, 1, P, P])."""
+    boxes = [grid.box(c)[:2] for c in grid.cells()]
+    which = torch.arange(len(data.areas)).repeat_interleave(len(boxes))
+    top = torch.tensor([b[0] for b in boxes]).repeat(len(data.areas))
+    left = torch.tensor([b[1] for b in boxes]).repeat(len(data.areas))
+    return (crop(data.areas, which, top, left, grid.patch), crop(data.masks, which, top, left, grid.patch))
+
+
+@torch.no_grad()
+def seg_scores(net: UNet, cfg: SegModelConfig, rgb: torch.Tensor, mask: torch.Tensor, batch: int = 512) -> dict:
+    inter = union = correct = 0
+    for i in range(0, len(rgb), batch):
+        pred = net.predict_mask(normalise(rgb[i:i + batch], cfg)).bool()
+        gt = mask[i:i + batch].bool()
+        inter += int((pred & gt).sum())
+        union += int((pred | gt).sum())
+        correct += int((pred == gt).sum())
+    return {"val_iou": inter / union if union else 1.0, "val_pixel_acc": correct / mask.numel()}
+
+
+def train(args: UNetArgs, resume: bool = False, overwrite: bool = False, progress: bool = True) -> Path:
+    torch.set_num_threads(args.threads)
+    ds = PreparedDataset.open(resolve_dataset(args.dataset))
+    g = ds.grid
+    train_data = load_split(ds, "train", with_masks=True)
+    val_data = load_split(ds, "val", with_masks=True)
+    mean, std = channel_stats(train_data.areas)
+    cfg = SegModelConfig(net=UNetConfig(in_channels=3, base=args.base, n_classes=2), norm_mean=mean, norm_std=std,
+                         building_class=ds.classes[ds.building_class])
+    run, state = Run.start(Path(args.run) if args.run else default_run_dir("unet", ds.name),
+                           args, resume=resume, overwrite=overwrite)
+
+    torch.manual_seed(args.seed)
+    net = UNet(cfg.net)
+    opt = torch.optim.Adam(net.parameters(), lr=args.lr)
+    gen = torch.Generator().manual_seed(args.seed)
+    val_rgb, val_mask = grid_patches(val_data, g)
+    it, best, wall = 0, -1.0, 0.0
+    if state is not None:
+        net.load_state_dict(state["net"])
+        opt.load_state_dict(state["opt"])
+        gen.set_state(state["rng"])
+        it, best, wall = state["iter"], state["best"], state["wall_s"]
+        run.truncate_log(it)
+    meta = {"dataset": ds.name, "dataset_hash": ds.hash, "split": "train", "command": command_line(),
+            "train_args": asdict(args), "run": str(run.path)}
+
+    def save(name: str, extra: dict) -> Path:
+        return checkpoint.save(run.path / name, "unet", cfg, net.state_dict(), {**meta, **extra})
+
+    def save_state():
+        run.save_state({"net": net.state_dict(), "opt": opt.state_dict(), "rng": gen.get_state(),
+                        "iter": it, "best": best, "wall_s": wall})
+
+    N, A, P = len(train_data.areas), g.area_px, g.patch
+    bar = tqdm(total=args.iters, initial=it, desc="train unet", disable=not progress, unit="it")
+    t0 = time.perf_counter() - wall
+    net.train()
+    with StopFlag() as stop:
+        while it < args.iters:
+            if stop.requested:
+                wall = time.perf_counter() - t0
+                save_state()
+                bar.close()
+                print(f"interrupted at iteration {it}; continue with --resume (run {run.path})")
+                raise KeyboardInterrupt
+            which = torch.randint(N, (args.batch,), generator=gen)
+            top = torch.randint(A - P + 1, (args.batch,), generator=gen)
+            left = torch.randint(A - P + 1, (args.batch,), generator=gen)
+            flip = torch.randint(4, (args.batch,), generator=gen) if args.flips else None
+            x = normalise(crop(train_data.areas, which, top, left, P, flip), cfg)
+            y = crop(train_data.masks, which, top, left, P, flip)[:, 0].long()
+            loss = F.cross_entropy(net(x), y)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            it += 1
+            bar.update(1)
+            if it % args.val_every == 0 or it == args.iters:
+                net.eval()
+                v = seg_scores(net, cfg, val_rgb, val_mask)
+                net.train()
+                wall = time.perf_counter() - t0
+                rec = {"iter": it, "loss": loss.item(), **v, "wall_s": round(wall, 1)}
+                run.log(rec)
+                bar.set_postfix(loss=f"{rec['loss']:.3f}", iou=f"{v['val_iou']:.3f}")
+                if v["val_iou"] > best:
+                    best = v["val_iou"]
+                    save("best.pt", {"iter": it, **v, "wall_s": round(wall, 1)})
+            if it % args.save_every == 0 or it == args.iters:
+                wall = time.perf_counter() - t0
+                save_state()
+    bar.close()
+    save("final.pt", {"iter": it, "wall_s": round(wall, 1)})
+    best_path = run.path / "best.pt"
+    if args.out:
+        ck = checkpoint.load(best_path)
+        checkpoint.save(args.out, "unet", ck["config"], ck["state_dict"], ck["meta"])
+    return best_path
