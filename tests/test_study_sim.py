@@ -339,9 +339,8 @@ def test_report_from_the_command_line(sim, capsys):
     check_report(rep, sim)
     md = (out / "report.md").read_text()
     assert md in printed and "| humans |" in md and "McNemar" in md
-    for name in ("success-by-difficulty.png", "success-by-difficulty-eval.png"):
-        img = Image.open(out / name)
-        assert img.size[0] > 600 and img.size[1] > 300
+    img = Image.open(out / "success-by-difficulty.png")
+    assert img.size[0] > 600 and img.size[1] > 300
 
 
 def test_report_on_the_web_is_the_same(sim):

@@ -32,7 +32,7 @@ from model.env.patches import BLACK, patch_at
 
 router = APIRouter(prefix="/researcher")
 OUTCOMES = ("success", "out_of_moves", "timeout")
-FIGURES = ("success-by-difficulty.png", "success-by-difficulty-eval.png")
+FIGURES = ("success-by-difficulty.png",)
 MAX_RESAMPLES = 20000
 
 

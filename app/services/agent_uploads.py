@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
+import shutil
 import tempfile
 from datetime import datetime
 from pathlib import Path
@@ -47,13 +49,16 @@ def add_uploaded_agent(db: Session, runner: ar.AgentRunner, study: LoadedStudy, 
         raise UploadError(f"name {name!r}: use letters, digits and . _ + - only (starting with a letter or digit)")
     uploads_dir = Path(uploads_dir).resolve()
     uploads_dir.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=uploads_dir, prefix=".upload-", suffix=".pt.partial")
+    staging = Path(tempfile.mkdtemp(dir=uploads_dir, prefix=".upload-", suffix=".partial"))
+    # under the uploaded file's own name, so the agent's default name comes from it (as for `airloc eval`)
+    stem = re.sub(r"[^A-Za-z0-9._+-]", "-", Path(filename).stem).strip(".-_+") or "upload"
+    tmp = staging / f"{stem[:80]}.pt"
     try:
-        with os.fdopen(fd, "wb") as f:
+        with open(tmp, "wb") as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        kind = _load_checked(Path(tmp), filename)
+        kind = _load_checked(tmp, filename)
         if privileged and not registry.KINDS[kind].walks:
             raise UploadError(f"{filename}: a {kind} agent does not walk, so it has no privileged variant")
         sha = hashlib.sha256(data).hexdigest()
@@ -83,9 +88,9 @@ def add_uploaded_agent(db: Session, runner: ar.AgentRunner, study: LoadedStudy, 
         spec_text = f"{spec.kind}:{final}={agent.name}"
         rec = m.AgentRecord(name=agent.name, spec=spec_text, kind=spec.kind, checkpoint_path=str(final),
                             checkpoint_sha256=sha, origin="upload", study_id=study.id,
-                            meta={"filename": filename[:200], "describe": agent.describe()}, created_at=now)
+                            meta={"filename": filename[:200], "checkpoint_kind": kind}, created_at=now)
         db.add(rec)
         db.flush()
         return rec
     finally:
-        Path(tmp).unlink(missing_ok=True)
+        shutil.rmtree(staging, ignore_errors=True)

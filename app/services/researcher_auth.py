@@ -112,8 +112,12 @@ class FailedLogins:
 def login(db: Session, creds: Credentials, settings: Settings, username: str, password: str,
           now: datetime) -> str | None:
     """A new session's cookie secret for the right username and password, else None."""
+    stored = creds.password_hash
+    if creds.source != "settings":          # read it afresh: `airloc study password` may have changed it
+        row = db.get(m.ResearcherCredential, creds.username)
+        stored = row.password_hash if row is not None else stored
     user_ok = hmac.compare_digest(username.encode(), creds.username.encode())
-    pass_ok = check_password(password, creds.password_hash)     # always run: no timing hint on the user
+    pass_ok = check_password(password, stored)     # always run: no timing hint on the user
     if not (user_ok and pass_ok):
         return None
     secret = secrets.token_urlsafe(32)

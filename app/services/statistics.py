@@ -300,19 +300,15 @@ def _as_eval_report(rep: dict, rows: list[dict], what: str) -> dict:
 
 
 def figures(rep: dict, out_dir: Path) -> dict[str, Path]:
-    """success-by-difficulty.png: humans and every agent on the humans' games (the thesis's
-    Figure 14); success-by-difficulty-eval.png: the agents on the whole evaluation list."""
+    """success-by-difficulty.png: humans and every agent on the humans' games, with Wilson 95%
+    intervals (the thesis's Figure 14), drawn by the evaluation's own `difficulty_figure`."""
     from model.eval.plots import difficulty_figure
 
-    out: dict[str, Path] = {}
-    T = rep["study"]["T"]
     same = _as_eval_report(rep, rep["same_games"], "humans' games")
-    if same["results"]:
-        out["success-by-difficulty.png"] = difficulty_figure(same, T, Path(out_dir) / "success-by-difficulty.png")
-    ev = _as_eval_report(rep, rep["eval_list"]["rows"], "evaluation list")
-    if ev["results"]:
-        out["success-by-difficulty-eval.png"] = difficulty_figure(ev, T, Path(out_dir) / "success-by-difficulty-eval.png")
-    return out
+    if not same["results"]:
+        return {}
+    name = "success-by-difficulty.png"
+    return {name: difficulty_figure(same, rep["study"]["T"], Path(out_dir) / name)}
 
 
 def coverage(db: Session, study: LoadedStudy) -> dict[str, dict[str, list[int]]]:

@@ -111,12 +111,14 @@
   // ---- the probabilities ---------------------------------------------------------------
   function compass(box, probs, taken, note) {
     box.replaceChildren();
-    const best = probs ? probs.indexOf(Math.max(...probs)) : -1;
+    // the most likely move, when there is one (a uniform distribution has none)
+    const top = probs ? Math.max(...probs) : 0;
+    const best = probs && probs.filter((p) => p > top - 1e-9).length === 1 ? probs.indexOf(top) : -1;
     for (const a of LAYOUT) {
       const d = document.createElement("div");
       d.className = "pc";
       if (a === 8) {
-        d.classList.add("centre");
+        d.classList.add("mid");
         d.textContent = note || "";
       } else {
         const p = probs ? probs[a] : null;
