@@ -124,6 +124,16 @@ def test_researcher_pages_in_the_browser(server, browser):
     assert page.inner_text("[data-k='states.finished']") == "3"
     assert "8 / 8" in page.inner_text("#agents-table")
     shot(page, "r03-progress")
+    page.click("#participants a >> text=bob")
+    page.wait_for_url("**/participants/*")
+    assert page.inner_text("h1") == "Participant bob"
+    shot(page, "r03b-participant")
+    page.click("#btn-delete")
+    page.locator("#confirm-id").wait_for()
+    shot(page, "r03c-delete-confirm")
+    page.goto(f"{url}/researcher")
+    assert "t" in page.inner_text("table.data tbody")
+    shot(page, "r03d-dashboard")
 
     # games, filtered, and a replay
     page.goto(f"{url}/researcher/studies/t/games")
@@ -169,6 +179,8 @@ def test_researcher_pages_in_the_browser(server, browser):
     with page.expect_download() as dl:
         page.click("#dl-zip")
     assert dl.value.suggested_filename == "t-export.zip"
+    page.check("input[name=practice]")
+    assert page.get_attribute("#dl-moves", "href").endswith("/export/moves.csv?practice=1")
     shot(page, "r08-export")
     page.goto(f"{url}/researcher/studies/t/agents")
     assert page.locator("#agents-table tbody tr").count() == 3

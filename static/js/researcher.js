@@ -7,6 +7,17 @@
     f.addEventListener("submit", (e) => { if (!window.confirm(f.dataset.confirm)) e.preventDefault(); });
   }
 
+  // Export page: the single-file links follow the options of the zip's form.
+  const exportForm = document.getElementById("export-form");
+  if (exportForm) {
+    const sync = () => {
+      const q = new URLSearchParams(new FormData(exportForm)).toString();
+      for (const a of document.querySelectorAll("a.dl-file")) a.search = q;
+    };
+    exportForm.addEventListener("change", sync);
+    sync();
+  }
+
   const box = document.querySelector("[data-progress-url]");
   if (!box) return;
   const url = box.dataset.progressUrl;
