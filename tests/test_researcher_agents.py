@@ -187,6 +187,8 @@ def test_the_web_app_answers_while_agents_run(dataset, tmp_path, monkeypatch):
         assert player.post(f"/api/games/{g['game']}/moves", json={"step": 0, "action": 2}).status_code == 200
         prog = c.get("/researcher/api/studies/t/progress").json()
         assert prog["agents"][0]["job"]["status"] == "running" and prog["agents"][0]["job"]["done"] == 0
+        again = app.state.runner.ensure_study(app.state.studies["t"])     # asked again while it runs
+        assert again == jobs and jobs[0].total == 4                        # the same job, the games once
     finally:
         SlowAgent.gate.set()
     wait_for_agents(app.state.runner, "t")

@@ -3,6 +3,7 @@ checkpoint, an agent's trajectory for a game, and the policy's distribution at a
 
 from __future__ import annotations
 
+from concurrent.futures import TimeoutError as FutureTimeout
 from datetime import datetime
 
 from fastapi import APIRouter, Depends, Request
@@ -111,7 +112,10 @@ def agent_trajectory(request: Request, name: str, game: str, st: LoadedStudy = D
     name = _agent_name(db, st, name)
     spec = _game(db, st, game)
     db.commit()
-    t = request.app.state.runner.trajectory(st, name, spec)
+    try:
+        t = request.app.state.runner.trajectory(st, name, spec)
+    except FutureTimeout:
+        raise ApiError(503, "busy", "the agents' worker did not answer in time; try again") from None
     rec = t.to_dict()
     return {"agent": name, "game": spec.key, "outcome": t.outcome, "success": t.success, "n_moves": t.n_steps,
             "final": list(t.final_cell), "steps": rec["steps"], "record": rec}
@@ -131,6 +135,8 @@ def agent_policy(request: Request, name: str, game: str, actions: str = "", st: 
     db.commit()
     try:
         out = request.app.state.runner.probe(st, name, spec, path)
+    except FutureTimeout:
+        raise ApiError(503, "busy", "the agents' worker did not answer in time; try again") from None
     except ar.ProbeError as e:
         raise ApiError(409 if "ends after" in str(e) else 422, "bad_path", str(e)) from None
     return {"game": spec.key, "actions": path, **out}

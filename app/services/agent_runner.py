@@ -207,6 +207,7 @@ class Job:
     error: str | None = None
     created: float = field(default_factory=time.time)
     finished: float | None = None
+    queued: set = field(default_factory=set, repr=False)    # game keys handed to the worker
 
     def to_dict(self) -> dict[str, Any]:
         return {"id": self.id, "study": self.study_id, "agent": self.agent, "total": self.total, "done": self.done,
@@ -300,6 +301,8 @@ class AgentRunner:
             if job is None:
                 job = Job(next(self._job_ids), study.id, name, 0)
                 self.jobs[job.id] = job
+            games = [g for g in dict.fromkeys(games) if g.key not in job.queued]   # asked twice: queued once
+            job.queued.update(g.key for g in games)
             job.total += len(games)
         for g in games:
             self.submit(lambda g=g, job=job: self._run_game(job, study, g), BATCH)
@@ -339,7 +342,9 @@ class AgentRunner:
                 todo[name] = [g for _, g in wanted if g.key not in have]
         for name, games in todo.items():
             if games:
-                jobs.append(self.enqueue(study, name, games))
+                job = self.enqueue(study, name, games)
+                if job not in jobs:
+                    jobs.append(job)
         return jobs
 
     def jobs_for(self, study_id: str) -> list[Job]:
