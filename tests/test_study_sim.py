@@ -34,7 +34,6 @@ from model.agents.airloc import AirLocAgent  # noqa: E402
 from model.agents.baselines import Privileged, PrivilegedRandom  # noqa: E402
 from model.agents.play import context_for, play  # noqa: E402
 from model.env.grid import GameState, chebyshev, move  # noqa: E402
-from model.records import GameSpec  # noqa: E402
 
 Z95 = 1.959963984540054
 

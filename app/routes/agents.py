@@ -16,6 +16,7 @@ from app.errors import ApiError, not_found
 from app.researcher_deps import checked_form, csrf_header, researcher, rstudy
 from app.routes.researcher import back, render
 from app.services import agent_runner as ar
+from app.services import researcher as rs
 from app.services.agent_uploads import UploadError, add_uploaded_agent
 from app.services.studies import LoadedStudy
 from model.records import GameSpec
@@ -43,9 +44,8 @@ def _game(db: Session, st: LoadedStudy, key: str) -> GameSpec:
 @router.get("/studies/{study_id}/agents", response_class=HTMLResponse)
 def agents_page(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
                 db: Session = Depends(get_db), done: str | None = None, error: str | None = None):
-    from app.routes.researcher import _agents_status
-
-    return render(request, "agents.html", s, st=st, agents=_agents_status(db, request, st), done=done, error=error,
+    return render(request, "agents.html", s, st=st, agents=rs.agents_status(db, request.app.state.runner, st),
+                  done=done, error=error,
                   max_mb=request.app.state.settings.upload_max_bytes // (1024 * 1024))
 
 
@@ -92,9 +92,7 @@ async def upload_agent(request: Request, st: LoadedStudy = Depends(rstudy), s: m
 @router.get("/api/studies/{study_id}/agents")
 def list_agents(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
                 db: Session = Depends(get_db)):
-    from app.routes.researcher import _agents_status
-
-    return {"study": st.id, "agents": _agents_status(db, request, st)}
+    return {"study": st.id, "agents": rs.agents_status(db, request.app.state.runner, st)}
 
 
 @router.post("/api/studies/{study_id}/agents/run")

@@ -106,16 +106,7 @@ async def logout(request: Request, s: m.ResearcherSession = Depends(researcher),
 # -- overview and progress -------------------------------------------------------------------------
 
 def _agents_status(db: Session, request: Request, st: LoadedStudy) -> list[dict]:
-    runner: ar.AgentRunner = request.app.state.runner
-    cov = stats.coverage(db, st)
-    jobs = {j.agent: j for j in runner.jobs_for(st.id)}
-    out = []
-    for name, c in cov.items():
-        rec = db.get(m.AgentRecord, name)
-        j = jobs.get(name)
-        out.append({"name": name, "spec": rec.spec if rec else "", "origin": rec.origin if rec else "",
-                    "played": c["played"], "eval": c["eval"], "job": j.to_dict() if j else None})
-    return out
+    return rs.agents_status(db, request.app.state.runner, st)
 
 
 @router.get("", response_class=HTMLResponse)
@@ -297,7 +288,7 @@ def patch_image(play_id: int, row: int, col: int, st: LoadedStudy = Depends(rstu
 
 # -- the comparison ------------------------------------------------------------------------------
 
-def _report(request: Request, db: Session, st: LoadedStudy, t: datetime, resamples: int | None, seed: int | None):
+def _report(db: Session, st: LoadedStudy, t: datetime, resamples: int | None, seed: int | None):
     n = 2000 if resamples is None else resamples
     if not 0 <= n <= MAX_RESAMPLES:
         raise ApiError(422, "invalid_request", f"resamples must lie in 0..{MAX_RESAMPLES}")
@@ -308,7 +299,7 @@ def _report(request: Request, db: Session, st: LoadedStudy, t: datetime, resampl
 def stats_page(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
                db: Session = Depends(get_db), t: datetime = Depends(now), resamples: int | None = None,
                seed: int | None = None):
-    rep = _report(request, db, st, t, resamples, seed)
+    rep = _report(db, st, t, resamples, seed)
     missing = [r for r in rep["same_games"][1:] if r["coverage"][0] < r["coverage"][1]]
     missing += [r for r in rep["eval_list"]["rows"] if r["coverage"][0] < r["coverage"][1]]
     if missing:
@@ -326,7 +317,7 @@ def stats_page(request: Request, st: LoadedStudy = Depends(rstudy), s: m.Researc
 def report_file(request: Request, fmt: str, st: LoadedStudy = Depends(rstudy),
                 s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db),
                 t: datetime = Depends(now), resamples: int | None = None, seed: int | None = None):
-    rep = _report(request, db, st, t, resamples, seed)
+    rep = _report(db, st, t, resamples, seed)
     disp = {"content-disposition": f'attachment; filename="{st.id}-report.{fmt}"'}
     if fmt == "json":
         return JSONResponse(rep, headers=disp)
@@ -337,11 +328,10 @@ def report_file(request: Request, fmt: str, st: LoadedStudy = Depends(rstudy),
 
 @router.get("/studies/{study_id}/figures/{name}")
 def figure(request: Request, name: str, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
-           db: Session = Depends(get_db), t: datetime = Depends(now), resamples: int | None = None,
-           seed: int | None = None, download: int = 0):
+           db: Session = Depends(get_db), t: datetime = Depends(now), seed: int | None = None, download: int = 0):
     if name not in FIGURES:
         raise not_found(f"figures are {', '.join(FIGURES)}")
-    rep = _report(request, db, st, t, 0, seed)      # the figure needs no bootstrap
+    rep = _report(db, st, t, 0, seed)      # the figure needs no bootstrap
     with tempfile.TemporaryDirectory() as tmp:
         made = stats.figures(rep, Path(tmp))
         if name not in made:

@@ -80,6 +80,21 @@ def progress(db: Session, study: LoadedStudy, now: datetime) -> dict:
     }
 
 
+def agents_status(db: Session, runner, study: LoadedStudy) -> list[dict]:
+    """Per agent of the study: its spec, how many of the humans' games and of the evaluation
+    list it has played, and its worker job (if any)."""
+    from app.services.statistics import coverage
+
+    jobs = {j.agent: j for j in runner.jobs_for(study.id)}
+    out = []
+    for name, c in coverage(db, study).items():
+        rec = db.get(m.AgentRecord, name)
+        j = jobs.get(name)
+        out.append({"name": name, "spec": rec.spec if rec else "", "origin": rec.origin if rec else "",
+                    "played": c["played"], "eval": c["eval"], "job": j.to_dict() if j else None})
+    return out
+
+
 def get_participant(db: Session, study: LoadedStudy, participant_id: int) -> m.Participant | None:
     p = db.get(m.Participant, participant_id)
     return p if p is not None and p.study_id == study.id else None
