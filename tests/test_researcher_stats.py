@@ -28,6 +28,10 @@ def test_mcnemar_exact(human, agent, cells):
     assert t["p_value"] == pytest.approx(exact_p(cells[1], cells[2]), rel=1e-12)
 
 
+def test_mcnemar_without_pairs():
+    assert stats.mcnemar([], [])["p_value"] is None
+
+
 def test_mcnemar_known_value():
     # 8 discordant pairs for the humans, 1 for the agent: p = 2 * (1 + 9) / 2^9
     t = stats.mcnemar([True] * 8 + [False], [False] * 8 + [True])

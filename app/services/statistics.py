@@ -84,10 +84,11 @@ def load(db: Session, study: LoadedStudy) -> StudyData:
 # -- statistics ----------------------------------------------------------------------------------
 
 def mcnemar(human: list[bool], agent: list[bool]) -> dict:
-    """McNemar's exact test on paired outcomes (two-sided binomial test on the discordant pairs)."""
+    """McNemar's exact test on paired outcomes (two-sided binomial test on the discordant pairs);
+    p = 1 without discordant pairs, None without pairs."""
     h, a = np.asarray(human, bool), np.asarray(agent, bool)
     b, c = int(np.sum(h & ~a)), int(np.sum(~h & a))
-    p = float(binomtest(b, b + c, 0.5).pvalue) if b + c else 1.0
+    p = float(binomtest(b, b + c, 0.5).pvalue) if b + c else (1.0 if h.size else None)
     return {"pairs": int(h.size), "both": int(np.sum(h & a)), "human_only": b, "agent_only": c,
             "neither": int(np.sum(~h & ~a)), "p_value": p}
 
