@@ -31,6 +31,13 @@ from model.train import embedder as emb_train  # noqa: E402
 from model.train import reinforce  # noqa: E402
 
 
+# The schedule that produced checkpoints/dubai/embedder.pt and airloc.pt (docs/training.md):
+#   airloc train embedder dubai --iters 6000 --lr-drop 0.75 --threads 1 ...
+#   airloc train agent dubai --embedder ... --iters 12000 --lr 1e-3 --lr-drop 0.75 --reward per_step ...
+COMMITTED = {"embedder": dict(iters=6000, batch=256, lr=1e-3, lr_drop=0.75),
+             "agent": dict(iters=12000, batch=64, lr=1e-3, lr_drop=0.75, reward="per_step")}
+
+
 def ensure_dubai(name: str) -> Path:
     from model.paths import resolve_dataset
 
@@ -51,8 +58,9 @@ def ensure_dubai(name: str) -> Path:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", default="dubai")
-    ap.add_argument("--embedder-iters", type=int, default=emb_train.EmbedderArgs.iters)
-    ap.add_argument("--agent-iters", type=int, default=reinforce.ReinforceArgs.iters)
+    ap.add_argument("--embedder-iters", type=int, default=COMMITTED["embedder"]["iters"])
+    ap.add_argument("--agent-iters", type=int, default=COMMITTED["agent"]["iters"])
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per stage (default 1, as committed)")
     ap.add_argument("--quick", action="store_true", help="a few iterations per stage (smoke test)")
     ap.add_argument("--progress", action="store_true", help="show progress bars (stderr)")
     a = ap.parse_args()
@@ -64,13 +72,12 @@ def main() -> int:
     load0 = os.getloadavg()
 
     t0 = time.perf_counter()
-    e_args = emb_train.EmbedderArgs(str(ds), iters=a.embedder_iters, run=str(out / "embedder"),
-                                    val_every=max(a.embedder_iters // 8, 1), save_every=max(a.embedder_iters // 4, 1))
+    e_args = emb_train.EmbedderArgs(str(ds), **{**COMMITTED["embedder"], "iters": a.embedder_iters},
+                                    threads=a.threads, run=str(out / "embedder"))
     emb = emb_train.train(e_args, progress=a.progress)
     t1 = time.perf_counter()
-    r_args = reinforce.ReinforceArgs(str(ds), str(emb), iters=a.agent_iters, run=str(out / "agent"),
-                                     cache_dir="off", val_every=max(a.agent_iters // 12, 1),
-                                     save_every=max(a.agent_iters // 4, 1))
+    r_args = reinforce.ReinforceArgs(str(ds), str(emb), **{**COMMITTED["agent"], "iters": a.agent_iters},
+                                     threads=a.threads, run=str(out / "agent"), cache_dir="off")
     agent = reinforce.train(r_args, progress=a.progress)
     t2 = time.perf_counter()
 

@@ -201,6 +201,19 @@ def trained_embedder(smooth_dataset, tmp_path_factory):
     return path, d / "emb"
 
 
+def _untrained_embedder(ds, path, seg="none"):
+    """An initialised (untrained) embedder checkpoint for ds, for tests that only need one to exist."""
+    from model.nets.embedder import EmbedderConfig, EmbedderModelConfig
+
+    mean, std = channel_stats(load_split(ds, "train").areas)
+    cfg = EmbedderModelConfig(net=EmbedderConfig(in_channels=4 if seg == "gt" else 3), norm_mean=mean,
+                              norm_std=std, seg=seg)
+    torch.manual_seed(0)
+    net = emb_train.PairEmbedder(cfg.net)
+    emb_train.init_weights(net)
+    return checkpoint.save(path, "embedder", cfg, net.state_dict(), {"dataset_hash": ds.hash})
+
+
 def test_embedder_training_learns(smooth_dataset, trained_embedder):
     path, run = trained_embedder
     log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
@@ -235,13 +248,13 @@ def test_resume_equals_uninterrupted_run(smooth_dataset, tmp_path):
 
 
 def _agent_args(ds, emb, tmp_path, name, **kw):
-    base = dict(iters=40, batch=32, lr=1e-3, val_every=20, save_every=20, threads=1,
+    base = dict(iters=40, batch=32, lr=1e-3, val_every=20, save_every=20, threads=1, val_flips=1,
                 run=str(tmp_path / name), cache_dir=str(tmp_path / "cache"))
     return reinforce.ReinforceArgs(str(ds.path), str(emb), **{**base, **kw})
 
 
 def test_agent_resume_equals_uninterrupted_and_round_trips(smooth_dataset, tmp_path):
-    emb, _ = _embedder(smooth_dataset, tmp_path, iters=20)
+    emb = _untrained_embedder(smooth_dataset, tmp_path / "emb.pt")
     full = _agent_args(smooth_dataset, emb, tmp_path, "full", iters=10, val_every=5, save_every=5)
     reinforce.train(full, progress=False)
     half = _agent_args(smooth_dataset, emb, tmp_path, "half", iters=5, val_every=5, save_every=5)
@@ -270,9 +283,10 @@ def test_agent_resume_equals_uninterrupted_and_round_trips(smooth_dataset, tmp_p
 
 def test_validation_on_cache_equals_playing_the_games(smooth_dataset, tmp_path):
     """The success logged while training is what the agent scores when it plays the val games."""
-    emb, _ = _embedder(smooth_dataset, tmp_path, iters=20)
-    best = reinforce.train(_agent_args(smooth_dataset, emb, tmp_path, "a", iters=20), progress=False)
+    emb = _untrained_embedder(smooth_dataset, tmp_path / "emb.pt")
+    best = reinforce.train(_agent_args(smooth_dataset, emb, tmp_path, "a", iters=20, val_flips=4), progress=False)
     meta = checkpoint.load(best)["meta"]
+    assert 0 <= meta["val_success_flips"] <= 1
     agent = AirLocAgent.from_checkpoint(best)
     games = smooth_dataset.games("val")
     wins = [play(agent, context_for(smooth_dataset, gm), gm).outcome == "success" for gm in games]
@@ -308,7 +322,7 @@ def test_short_agent_training_improves(smooth_dataset, trained_embedder, tmp_pat
                                      dict(seg="gt", use_rgb=False)])
 def test_agent_variants_train_and_play(smooth_dataset, tmp_path, variant):
     seg = variant.get("seg", "none")
-    emb, _ = _embedder(smooth_dataset, tmp_path, iters=4, seg="gt" if seg != "none" else "none")
+    emb = _untrained_embedder(smooth_dataset, tmp_path / "emb.pt", "gt" if seg != "none" else "none")
     best = reinforce.train(_agent_args(smooth_dataset, emb, tmp_path, "v", iters=4, val_every=2, **variant),
                            progress=False)
     agent = AirLocAgent.from_checkpoint(best)
@@ -325,7 +339,7 @@ def test_seg_unet_agent(smooth_dataset, tmp_path):
                                              threads=1, run=str(tmp_path / "u")), progress=False)
     ck = checkpoint.load(u)
     assert ck["kind"] == "unet" and ck["meta"]["val_iou"] > 0
-    emb, _ = _embedder(smooth_dataset, tmp_path, iters=4, seg="gt")
+    emb = _untrained_embedder(smooth_dataset, tmp_path / "emb.pt", "gt")
     best = reinforce.train(_agent_args(smooth_dataset, emb, tmp_path, "s", iters=4, val_every=2, seg="unet",
                                        unet=str(u)), progress=False)
     agent = AirLocAgent.from_checkpoint(best)
@@ -336,10 +350,10 @@ def test_seg_unet_agent(smooth_dataset, tmp_path):
         reinforce.train(_agent_args(smooth_dataset, emb, tmp_path, "s2", seg="unet"), progress=False)
 
 
-def test_global_classifier_and_agent(smooth_dataset, tmp_path):
-    emb, _ = _embedder(smooth_dataset, tmp_path, iters=20)
-    best = global_offsets.train(global_offsets.GlobalArgs(str(smooth_dataset.path), iters=60, batch=64,
-                                                          val_every=30, threads=1, init_embedder=str(emb),
+def test_global_classifier_and_agent(smooth_dataset, trained_embedder, tmp_path):
+    emb, _ = trained_embedder
+    best = global_offsets.train(global_offsets.GlobalArgs(str(smooth_dataset.path), iters=30, batch=64,
+                                                          val_every=15, threads=1, init_embedder=str(emb),
                                                           run=str(tmp_path / "g")), progress=False)
     meta = checkpoint.load(best)["meta"]
     agent = GlobalAgent.from_checkpoint(best)

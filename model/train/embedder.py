@@ -32,15 +32,16 @@ from model.train.runs import Run, StopFlag, command_line, default_run_dir
 class EmbedderArgs:
     dataset: str                   # prepared dataset (name under datasets/ or a path)
     seg: str = "none"              # "gt": 4th input channel = ground-truth building mask
-    iters: int = 4000              # optimiser steps
+    iters: int = 6000              # optimiser steps
     batch: int = 256               # pairs per step
     lr: float = 1e-3               # Adam
+    lr_drop: float = 0.75          # after this fraction of --iters the learning rate drops 10x (1: never)
     offsets: str = "any"           # "any": pairs at any pixel position; "grid": grid cells only
     flips: bool = True             # random flips (both patches and the label) as augmentation
     val_every: int = 250
     save_every: int = 500          # resumable state every this many steps
     seed: int = 0
-    threads: int = 2               # torch intra-op threads
+    threads: int = 1               # torch intra-op threads (1: robust on a busy machine)
     run: str = ""                  # run folder (default runs/embedder-<dataset>[-seg])
     out: str = ""                  # also copy the best checkpoint here
 
@@ -135,6 +136,8 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
                 bar.close()
                 print(f"interrupted at iteration {it}; continue with --resume (run {run.path})")
                 raise KeyboardInterrupt
+            for group in opt.param_groups:   # step schedule: 10x lower for the last (1 - lr_drop) of the steps
+                group["lr"] = args.lr * (0.1 if it >= args.lr_drop * args.iters else 1.0)
             cur, goal, label, cm, gm = sampler.sample(args.batch, gen)
             cl = torch.channels_last   # 2x faster convolutions on a CPU
             _, logits = net(cfg.prepare(cur, cm).contiguous(memory_format=cl),

@@ -31,13 +31,14 @@ class GlobalArgs:
     iters: int = 3000
     batch: int = 256
     lr: float = 1e-3
+    lr_drop: float = 0.75          # after this fraction of --iters the learning rate drops 10x (1: never)
     offsets: str = "any"           # "any": pairs at any pixel position; "grid": grid cells only
     flips: bool = True
     init_embedder: str = ""        # start from this embedder checkpoint (all but the output layer)
     val_every: int = 250
     save_every: int = 500
     seed: int = 0
-    threads: int = 2
+    threads: int = 1
     run: str = ""
     out: str = ""
 

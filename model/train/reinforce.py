@@ -50,6 +50,7 @@ class ReinforceArgs:
     iters: int = 6000               # REINFORCE iterations (one Adam step each)
     batch: int = 64                 # episodes per iteration
     lr: float = 1e-4                # Adam
+    lr_drop: float = 1.0            # after this fraction of --iters the learning rate drops 10x (1: never)
     gamma: float = 0.9
     max_moves: int = 10             # T
     entropy: float = 0.0            # entropy bonus coefficient (0: none, as the thesis)
@@ -65,6 +66,7 @@ class ReinforceArgs:
     off_area_fill: str = "black"    # "black" or "mean" (the training split's mean colour)
     init: str = ""                  # start from this agent checkpoint's weights (e.g. to fine-tune it)
     val_every: int = 250
+    val_flips: int = 4              # choose best.pt by val success over the val games under this many flips
     save_every: int = 1000          # resumable state every this many iterations
     seed: int = 0
     threads: int = 1                # torch intra-op threads (1: small ops; robust on a busy machine)
@@ -157,16 +159,22 @@ def rollout(policy: AirLocPolicy, env: BatchedEnv, embed, gen: torch.Generator |
 
 
 @torch.no_grad()
-def evaluate(policy: AirLocPolicy, env: BatchedEnv, embed, games) -> dict:
-    """Deterministic (argmax) success on a fixed game list: {'val_success', 'val_success_d1', ...}."""
+def evaluate(policy: AirLocPolicy, env: BatchedEnv, embed, games, flips: int = 1) -> dict:
+    """Deterministic (argmax) success on a fixed game list: {'val_success', 'val_success_d1', ...}
+    (the list as it is, flip 0: what `airloc eval` reports); with flips > 1 also
+    'val_success_flips', the mean over the list under flip codes 0..flips-1 (4x the games: a
+    less noisy number to choose checkpoints by)."""
     area, start, goal = games
-    env.reset(area, start, goal)
+    n = len(area)
+    f = torch.arange(flips).repeat_interleave(n)
+    env.reset(area.repeat(flips), start.repeat(flips, 1), goal.repeat(flips, 1), f)
     out = rollout(policy, env, embed, None, greedy=True)
-    d = env.difficulty
-    res = {"val_success": float(out["success"].float().mean()),
-           "val_moves": float(out["valid"].sum(1).float().mean())}
+    win, d = out["success"][:n], env.difficulty[:n]
+    res = {"val_success": float(win.float().mean()), "val_moves": float(out["valid"][:n].sum(1).float().mean())}
     for k in torch.unique(d).tolist():
-        res[f"val_success_d{k}"] = float(out["success"][d == k].float().mean())
+        res[f"val_success_d{k}"] = float(win[d == k].float().mean())
+    if flips > 1:
+        res["val_success_flips"] = float(out["success"].float().mean())
     return res
 
 
@@ -250,7 +258,8 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
     if cfg.freeze_embedder:
         folder = None if args.cache_dir == "off" else Path(args.cache_dir or runs_dir() / "cache")
         train_embed = CachedEmbedder(cached_embeddings(policy, train_env.bank, train_env.mask_bank, 4, folder, progress))
-        val_embed = CachedEmbedder(cached_embeddings(policy, val_env.bank, val_env.mask_bank, 1, folder, progress))
+        val_embed = CachedEmbedder(cached_embeddings(policy, val_env.bank, val_env.mask_bank, args.val_flips,
+                                                     folder, progress))
     else:
         train_embed = val_embed = LiveEmbedder(policy, masks)
     games = GameSampler(grid, len(train_data.indices), args.difficulty)
@@ -284,7 +293,7 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
 
     if it == 0:   # the untrained start, for the curve
         policy.eval()
-        run.log({"iter": 0, **evaluate(policy, val_env, val_embed, vgames), "wall_s": 0.0})
+        run.log({"iter": 0, **evaluate(policy, val_env, val_embed, vgames, args.val_flips), "wall_s": 0.0})
     stats = {"loss": 0.0, "success": 0.0, "return": 0.0, "entropy": 0.0, "n": 0}
     bar = tqdm(total=args.iters, initial=it, desc="train agent", disable=not progress, unit="it")
     t0 = time.perf_counter() - wall
@@ -297,6 +306,8 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
                 bar.close()
                 print(f"interrupted at iteration {it}; continue with --resume (run {run.path})")
                 raise KeyboardInterrupt
+            for group in opt.param_groups:   # step schedule (lr_drop < 1): 10x lower for the last steps
+                group["lr"] = args.lr * (0.1 if it >= args.lr_drop * args.iters else 1.0)
             area, start, goal, flip = games.sample(args.batch, gen)
             train_env.reset(area, start, goal, flip)
             ro = rollout(policy, train_env, train_embed, gen)
@@ -323,7 +334,7 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
             stats["n"] += 1
             if it % args.val_every == 0 or it == args.iters:
                 policy.eval()
-                v = evaluate(policy, val_env, val_embed, vgames)
+                v = evaluate(policy, val_env, val_embed, vgames, args.val_flips)
                 train_mode()
                 wall = time.perf_counter() - t0
                 n = max(stats.pop("n"), 1)
@@ -332,8 +343,9 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
                 stats = {k: 0.0 for k in stats} | {"n": 0}
                 run.log(rec)
                 bar.set_postfix(train=f"{rec['train_success']:.2f}", val=f"{v['val_success']:.3f}")
-                if v["val_success"] > best:
-                    best = v["val_success"]
+                score = v.get("val_success_flips", v["val_success"])
+                if score > best:
+                    best = score
                     save("best.pt", {"iter": it, **v, "wall_s": round(wall, 1)})
             if it % args.save_every == 0 or it == args.iters:
                 wall = time.perf_counter() - t0

@@ -31,12 +31,13 @@ class UNetArgs:
     iters: int = 2000
     batch: int = 64                # patches per step
     lr: float = 1e-3               # Adam
+    lr_drop: float = 1.0           # after this fraction of --iters the learning rate drops 10x (1: never)
     base: int = 4                  # widths base .. 16 base (4: the original release's size)
     flips: bool = True
     val_every: int = 250
     save_every: int = 500
     seed: int = 0
-    threads: int = 2
+    threads: int = 1
     run: str = ""
     out: str = ""
 
@@ -112,6 +113,8 @@ def train(args: UNetArgs, resume: bool = False, overwrite: bool = False, progres
                 bar.close()
                 print(f"interrupted at iteration {it}; continue with --resume (run {run.path})")
                 raise KeyboardInterrupt
+            for group in opt.param_groups:
+                group["lr"] = args.lr * (0.1 if it >= args.lr_drop * args.iters else 1.0)
             which = torch.randint(N, (args.batch,), generator=gen)
             top = torch.randint(A - P + 1, (args.batch,), generator=gen)
             left = torch.randint(A - P + 1, (args.batch,), generator=gen)
