@@ -33,9 +33,9 @@ from model.train import reinforce  # noqa: E402
 
 # The schedule that produced checkpoints/dubai/embedder.pt and airloc.pt (docs/training.md):
 #   airloc train embedder dubai --iters 6000 --lr-drop 0.75 --threads 1 ...
-#   airloc train agent dubai --embedder ... --iters 12000 --lr 1e-3 --lr-drop 0.75 --reward per_step ...
+#   airloc train agent dubai --embedder ... --iters 30000 --lr 1e-3 --lr-drop 0.8 --reward per_step ...
 COMMITTED = {"embedder": dict(iters=6000, batch=256, lr=1e-3, lr_drop=0.75),
-             "agent": dict(iters=12000, batch=64, lr=1e-3, lr_drop=0.75, reward="per_step")}
+             "agent": dict(iters=30000, batch=64, lr=1e-3, lr_drop=0.8, reward="per_step")}
 
 
 def ensure_dubai(name: str) -> Path:

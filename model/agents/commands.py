@@ -59,6 +59,14 @@ def cmd_info(a: argparse.Namespace) -> int:
     m = ck["meta"]
     n = sum(v.numel() for v in ck["state_dict"].values() if v.is_floating_point())
     print(f"{a.path}: {ck['kind']} checkpoint {m.get('name', '')!r}, {n:,} values")
+    if m.get("dataset"):
+        print(f"  trained on {m['dataset']} ({m.get('split', '?')} split, dataset hash {str(m.get('dataset_hash', ''))[:16]})")
+    if m.get("command"):
+        print(f"  made by: {m['command']}")
+    scores = {k: v for k, v in m.items() if k.startswith("val_") and isinstance(v, (int, float))}
+    if "iter" in m:
+        shown = ", ".join(f"{k} {v:.3f}" for k, v in scores.items() if not k[-2:-1] == "d")
+        print(f"  chosen at iteration {m['iter']}" + (f": {shown}" if shown else ""))
     if "repository" in m:
         print(f"  from {m['repository']} ({m['source']['folder']}/{m['source']['file']}, "
               f"sha256 {m['source']['sha256'][:16]})")
