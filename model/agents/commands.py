@@ -63,6 +63,8 @@ def cmd_info(a: argparse.Namespace) -> int:
         print(f"  trained on {m['dataset']} ({m.get('split', '?')} split, dataset hash {str(m.get('dataset_hash', ''))[:16]})")
     if m.get("command"):
         print(f"  made by: {m['command']}")
+    if m.get("copied"):
+        print(f"  copied from: {m['copied']}")
     scores = {k: v for k, v in m.items() if k.startswith("val_") and isinstance(v, (int, float))}
     if "iter" in m:
         shown = ", ".join(f"{k} {v:.3f}" for k, v in scores.items() if not k[-2:-1] == "d")

@@ -1,0 +1,99 @@
+"""The committed checkpoints: each loads alone, says how it was made and on which data, and the
+published Dubai numbers are what these files give today."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from model import checkpoint
+from model.agents.registry import build
+from model.eval.evaluate import ARGMAX, play_unit
+from model.eval.metrics import summarize
+from model.paths import PROJECT_ROOT
+
+CHECKPOINTS = PROJECT_ROOT / "checkpoints"
+FILES = sorted(CHECKPOINTS.glob("*/*.pt"))
+RESULTS = PROJECT_ROOT / "docs" / "results" / "dubai-test.md"
+
+
+def test_the_expected_checkpoints_are_committed():
+    names = {p.relative_to(CHECKPOINTS).as_posix() for p in FILES}
+    for need in ("dubai/embedder.pt", "dubai/airloc.pt", "dubai/global.pt", "synth/embedder.pt", "synth/airloc.pt"):
+        assert need in names
+
+
+@pytest.mark.parametrize("path", FILES, ids=lambda p: p.relative_to(CHECKPOINTS).as_posix())
+def test_checkpoint_loads_alone_and_records_its_provenance(path: Path):
+    ck = checkpoint.load(path)
+    meta = ck["meta"]
+    assert ck["kind"] in {"agent", "embedder", "global", "unet"}
+    assert meta["dataset"] == path.parent.name and meta["split"] == "train"
+    assert len(meta["dataset_hash"]) == 64
+    assert meta["command"].startswith(f"airloc train {'agent' if ck['kind'] == 'agent' else ck['kind']} {meta['dataset']}")
+    assert path.stat().st_size < 5_000_000   # small files
+
+
+def test_dubai_checkpoints_were_trained_on_this_import(dubai_dataset):
+    for path in FILES:
+        if path.parent.name == "dubai":
+            assert checkpoint.load(path)["meta"]["dataset_hash"] == dubai_dataset.hash, path
+
+
+def _published_success(agent: str) -> float:
+    for line in RESULTS.read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 5 and cells[0] == agent and cells[1] == "argmax" and cells[2] == "10" and cells[3] == "176":
+            return float(cells[4])
+    raise AssertionError(f"{agent} has no argmax T = 10 row in {RESULTS}")
+
+
+@pytest.mark.parametrize("spec, name", [
+    ("airloc:checkpoints/dubai/airloc.pt", "airloc"),
+    ("privileged-local:checkpoints/dubai/embedder.pt", "privileged-local"),
+    ("global:checkpoints/dubai/global.pt", "global"),
+])
+def test_published_dubai_numbers_reproduce(dubai_dataset, spec, name):
+    """Argmax play is deterministic, so the table in docs/results is exactly what the files give."""
+    agent = build(spec)
+    games = dubai_dataset.games("test", 10)
+    s = summarize(play_unit(agent, dubai_dataset, games, ARGMAX))
+    assert s.games == 176
+    assert round(s.success_pct, 1) == _published_success(name)
+
+
+def test_results_table_names_every_dubai_agent():
+    text = RESULTS.read_text()
+    for path in FILES:
+        if path.parent.name == "dubai" and checkpoint.load(path)["kind"] == "agent":
+            assert re.search(rf"^\| {re.escape(path.stem)} \| argmax \|", text, re.M), path.stem
+
+
+@pytest.fixture(scope="module")
+def default_dataset(tmp_path_factory):
+    """The embedded default as a fresh machine generates it (about a minute on two cores)."""
+    from model.data import synth
+    from model.data.dataset import PreparedDataset
+
+    return PreparedDataset.open(synth.ensure_default(tmp_path_factory.mktemp("fresh") / "synth", progress=False))
+
+
+def test_synth_checkpoints_match_the_default_a_fresh_machine_generates(default_dataset):
+    """The demo study compares participants with these files, so the data they were trained on
+    must be the data that `airloc serve` generates."""
+    for path in FILES:
+        if path.parent.name == "synth":
+            assert checkpoint.load(path)["meta"]["dataset_hash"] == default_dataset.hash, path
+
+
+def test_demo_study_agents_build_and_play(default_dataset):
+    from app.studies import load_study
+
+    study = load_study(PROJECT_ROOT / "studies" / "demo.toml")
+    assert any(s.startswith("airloc:checkpoints/synth/") for s in study.agents.compare)
+    game = default_dataset.games("test", 10)[0]
+    for spec in study.agents.compare:
+        s = summarize(play_unit(build(spec), default_dataset, [game], ARGMAX))
+        assert s.games == 1
