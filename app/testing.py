@@ -1,5 +1,5 @@
 """Helpers for tests and tools that run the study app: a settable clock, a study file for
-any prepared dataset, and a real server on a free local port (for browser tests)."""
+any prepared dataset, a real server on a free local port and screenshots (for browser tests)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,16 @@ from datetime import datetime, timedelta, timezone
 from pathlib import Path
 from typing import Iterator
 
+
+ARTIFACTS = Path(__file__).resolve().parent.parent / "tests" / "artifacts"   # the browser tests' screenshots
+
+
+def shot(page, name: str, folder: Path = ARTIFACTS) -> Path:
+    """A full-page screenshot of a Playwright page, to look at after the tests."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{name}.png"
+    page.screenshot(path=str(path), full_page=True)
+    return path
 
 class FakeClock:
     """A clock that moves only when told (tests of deadlines and release times)."""
@@ -98,6 +108,18 @@ def build_test_dataset(root: Path, sizes: tuple[tuple[int, int], ...] = ((1020, 
     out = Path(root) / "prepared"
     build_dataset(out, "testdata", sources, info, ImportOptions(fractions=fractions), progress=False)
     return PreparedDataset.open(out)
+
+
+def start_and_goal(app, token: str) -> tuple[tuple[int, int], tuple[int, int]]:
+    """The start and goal cells of the game behind a participant's game token (what a scripted
+    player needs to choose its moves; the browser is never told the goal)."""
+    from sqlalchemy import select
+
+    from app import models as m
+
+    with app.state.sessions() as db:
+        g = db.scalar(select(m.Play).where(m.Play.token == token)).game
+        return (g.start_row, g.start_col), (g.goal_row, g.goal_col)
 
 
 # ---- the researcher area (issue 5) ------------------------------------------------------------

@@ -27,15 +27,13 @@ from pathlib import Path
 warnings.filterwarnings("ignore")
 
 from fastapi.testclient import TestClient  # noqa: E402
-from sqlalchemy import select  # noqa: E402
 
-from app import models as m  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.services import exports as ex  # noqa: E402
 from app.services import statistics as stats  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.testing import (TEST_PASSWORD, agent_checkpoint, agents_toml, build_test_dataset,  # noqa: E402
-                         researcher_client, study_toml, wait_for_agents)
+                         researcher_client, start_and_goal, study_toml, wait_for_agents)
 from model.env.grid import chebyshev, move  # noqa: E402
 from model.paths import CHECKPOINTS_DIR, datasets_dir  # noqa: E402
 
@@ -52,9 +50,7 @@ def participant(app, who: str) -> None:
     sess = c.post("/api/s/t/scored").json()
     while sess.get("current"):
         g = sess["current"]
-        with app.state.sessions() as db:
-            p = db.scalar(select(m.Play).where(m.Play.token == g["game"]))
-            pos, goal = (p.game.start_row, p.game.start_col), (p.game.goal_row, p.game.goal_col)
+        pos, goal = start_and_goal(app, g["game"])
         c.post(f"/api/games/{g['game']}/start")
         for step in range(10):
             a = min(range(8), key=lambda a: (chebyshev(move(pos, a), goal), (a + step + len(who)) % 8))

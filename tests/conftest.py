@@ -15,6 +15,18 @@ MASS_SAMPLE = SHARED / "data" / "massachusetts-sample"
 ORIGINAL = SHARED / "original-airloc"
 
 
+@pytest.fixture(scope="module")
+def browser():
+    """Debian's headless Chromium driven by Playwright (the browser tests skip where it is absent)."""
+    from app.screenshot import BROWSER_ARGS, CHROMIUM
+
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), args=BROWSER_ARGS, headless=True)
+        yield b
+        b.close()
+
+
 def need(path: Path) -> Path:
     if not path.exists():
         pytest.skip(f"{path} is absent (it ships beside the project in ../shared; CI always has it)")

@@ -6,24 +6,19 @@ from __future__ import annotations
 
 import re
 import warnings
-from pathlib import Path
 
 import pytest
-from sqlalchemy import select
 
 warnings.filterwarnings("ignore", message=".*httpx.*")
 from fastapi.testclient import TestClient  # noqa: E402
 
-from app import models as m  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.settings import Settings  # noqa: E402
+from app.screenshot import CHROMIUM  # noqa: E402
 from app.testing import (TEST_PASSWORD, agent_checkpoint, agents_toml, build_test_dataset,  # noqa: E402
-                         running_server, study_toml, wait_for_agents)
+                         running_server, shot, start_and_goal, study_toml, wait_for_agents)
 from model.env.grid import chebyshev, move  # noqa: E402
 
-CHROMIUM = Path("/usr/bin/chromium")
-ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
-BROWSER_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking"]
 
 pytestmark = [
     pytest.mark.browser,
@@ -40,9 +35,7 @@ def play_all(app, who: str, styles: str) -> None:
     sess = c.post("/api/s/t/scored").json()
     for style in styles:
         g = sess["current"]
-        with app.state.sessions() as db:
-            p = db.scalar(select(m.Play).where(m.Play.token == g["game"]))
-            pos, goal = (p.game.start_row, p.game.start_col), (p.game.goal_row, p.game.goal_col)
+        pos, goal = start_and_goal(app, g["game"])
         c.post(f"/api/games/{g['game']}/start")
         for step in range(10):
             options = [a for a in range(8) if move(pos, a) != goal] if style == "f" else range(8)
@@ -68,20 +61,6 @@ def server(tmp_path_factory):
     with running_server(app) as url:       # its start queues the agents (run_on_start)
         wait_for_agents(app.state.runner, "t")
         yield url, app
-
-
-@pytest.fixture(scope="module")
-def browser():
-    sync_api = pytest.importorskip("playwright.sync_api")
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), args=BROWSER_ARGS, headless=True)
-        yield b
-        b.close()
-
-
-def shot(page, name: str) -> None:
-    ARTIFACTS.mkdir(exist_ok=True)
-    page.screenshot(path=str(ARTIFACTS / f"{name}.png"), full_page=True)
 
 
 def watch(page) -> list[str]:

@@ -6,7 +6,6 @@ Screenshots go to tests/artifacts/ (look at them)."""
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import pytest
 from sqlalchemy import select
@@ -14,12 +13,10 @@ from sqlalchemy import select
 from app import models as m
 from app.main import create_app
 from app.settings import Settings
-from app.testing import build_test_dataset, running_server, study_toml
+from app.screenshot import CHROMIUM
+from app.testing import build_test_dataset, running_server, shot, study_toml
 from model.env.grid import move
 
-CHROMIUM = Path("/usr/bin/chromium")
-ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
-BROWSER_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking"]
 KEYS = {"w": 0, "e": 1, "d": 2, "c": 3, "x": 4, "z": 5, "a": 6, "q": 7}
 
 pytestmark = [
@@ -38,20 +35,6 @@ def server(tmp_path_factory):
     app = create_app(Settings(database_url=f"sqlite:///{tmp}/db.sqlite", studies=[f]))
     with running_server(app) as url:
         yield url, app
-
-
-@pytest.fixture(scope="module")
-def browser():
-    sync_api = pytest.importorskip("playwright.sync_api")
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), args=BROWSER_ARGS, headless=True)
-        yield b
-        b.close()
-
-
-def shot(page, name: str) -> None:
-    ARTIFACTS.mkdir(exist_ok=True)
-    page.screenshot(path=str(ARTIFACTS / f"{name}.png"), full_page=True)
 
 
 def moves_left(page) -> int:

@@ -24,7 +24,7 @@ from app.services import researcher as rs  # noqa: E402
 from app.services import researcher_auth as auth  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.testing import (TEST_PASSWORD, FakeClock, agents_toml, build_test_dataset,  # noqa: E402
-                         csrf_of, researcher_client, study_toml)
+                         csrf_of, researcher_client, start_and_goal, study_toml)
 from model.env.grid import chebyshev, move  # noqa: E402
 
 
@@ -48,9 +48,7 @@ def participant(app, who: str, games: int = 4, clock=None) -> TestClient:
     sess = c.post("/api/s/t/scored").json()
     for _ in range(games):
         g = sess["current"]
-        with app.state.sessions() as db:
-            p = db.scalar(select(m.Play).where(m.Play.token == g["game"]))
-            pos, goal = (p.game.start_row, p.game.start_col), (p.game.goal_row, p.game.goal_col)
+        pos, goal = start_and_goal(app, g["game"])
         c.post(f"/api/games/{g['game']}/start")
         for step in range(10):
             a = min(range(8), key=lambda a: chebyshev(move(pos, a), goal))

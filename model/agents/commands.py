@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
 
 from model.paths import resolve_dataset, runs_dir
@@ -65,9 +66,11 @@ def cmd_info(a: argparse.Namespace) -> int:
         print(f"  made by: {m['command']}")
     if m.get("copied"):
         print(f"  copied from: {m['copied']}")
-    scores = {k: v for k, v in m.items() if k.startswith("val_") and isinstance(v, (int, float))}
+    # the validation numbers of the step kept, without the per-difficulty ones (val_success_d1 ...)
+    scores = {k: v for k, v in m.items()
+              if k.startswith("val_") and isinstance(v, (int, float)) and not re.search(r"_d\d$", k)}
     if "iter" in m:
-        shown = ", ".join(f"{k} {v:.3f}" for k, v in scores.items() if not k[-2:-1] == "d")
+        shown = ", ".join(f"{k} {v:.3f}" for k, v in scores.items())
         print(f"  chosen at iteration {m['iter']}" + (f": {shown}" if shown else ""))
     if "repository" in m:
         print(f"  from {m['repository']} ({m['source']['folder']}/{m['source']['file']}, "

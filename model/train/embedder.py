@@ -25,7 +25,7 @@ from model.env.grid import ACTIONS
 from model.nets.embedder import EmbedderConfig, EmbedderModelConfig, PairEmbedder, load_pair_network
 from model.paths import resolve_dataset
 from model.train.data import PairSampler, SplitData, channel_stats, grid_pairs, load_split
-from model.train.runs import Run, StopFlag, command_line, default_run_dir
+from model.train.runs import Run, StopFlag, command_line, default_run_dir, step_lr
 
 
 @dataclass
@@ -134,10 +134,8 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
                 wall = time.perf_counter() - t0
                 save_state()
                 bar.close()
-                print(f"interrupted at iteration {it}; continue with --resume (run {run.path})")
-                raise KeyboardInterrupt
-            for group in opt.param_groups:   # step schedule: 10x lower for the last (1 - lr_drop) of the steps
-                group["lr"] = args.lr * (0.1 if it >= args.lr_drop * args.iters else 1.0)
+                run.interrupted(it)
+            step_lr(opt, args.lr, args.lr_drop, args.iters, it)
             cur, goal, label, cm, gm = sampler.sample(args.batch, gen)
             cl = torch.channels_last   # 2x faster convolutions on a CPU
             _, logits = net(cfg.prepare(cur, cm).contiguous(memory_format=cl),
@@ -165,11 +163,7 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
                 save_state()
     bar.close()
     save("final.pt", {"iter": it, "wall_s": round(wall, 1)})
-    best_path = run.path / "best.pt"
-    if args.out:
-        ck = checkpoint.load(best_path)
-        checkpoint.save(args.out, kind, ck["config"], ck["state_dict"], ck["meta"])
-    return best_path
+    return run.publish_best(kind, args.out)
 
 
 def train(args: EmbedderArgs, resume: bool = False, overwrite: bool = False, progress: bool = True) -> Path:

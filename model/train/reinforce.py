@@ -38,7 +38,7 @@ from model.nets.position import PositionConfig
 from model.paths import resolve_dataset, runs_dir
 from model.train.cache import CachedEmbedder, LiveEmbedder, cached_embeddings
 from model.train.data import load_split
-from model.train.runs import Run, StopFlag, command_line, default_run_dir
+from model.train.runs import Run, StopFlag, command_line, default_run_dir, step_lr
 
 
 @dataclass
@@ -304,10 +304,8 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
                 wall = time.perf_counter() - t0
                 save_state()
                 bar.close()
-                print(f"interrupted at iteration {it}; continue with --resume (run {run.path})")
-                raise KeyboardInterrupt
-            for group in opt.param_groups:   # step schedule (lr_drop < 1): 10x lower for the last steps
-                group["lr"] = args.lr * (0.1 if it >= args.lr_drop * args.iters else 1.0)
+                run.interrupted(it)
+            step_lr(opt, args.lr, args.lr_drop, args.iters, it)
             area, start, goal, flip = games.sample(args.batch, gen)
             train_env.reset(area, start, goal, flip)
             ro = rollout(policy, train_env, train_embed, gen)
@@ -352,8 +350,4 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
                 save_state()
     bar.close()
     save("final.pt", {"iter": it, "wall_s": round(wall, 1)})
-    best_path = run.path / "best.pt"
-    if args.out:
-        ck = checkpoint.load(best_path)
-        checkpoint.save(args.out, "agent", ck["config"], ck["state_dict"], ck["meta"])
-    return best_path
+    return run.publish_best("agent", args.out)

@@ -17,6 +17,7 @@ import json
 import shlex
 import sys
 from pathlib import Path
+from typing import NoReturn
 
 import torch
 
@@ -88,6 +89,28 @@ class Run:
         buf = io.BytesIO()
         torch.save(state, buf)
         atomic_write_bytes(self.path / "state.pt", buf.getvalue())
+
+    def interrupted(self, iteration: int) -> NoReturn:
+        """After the loop saved its state on Ctrl-C: say how to go on, and stop."""
+        print(f"interrupted at iteration {iteration}; continue with --resume (run {self.path})")
+        raise KeyboardInterrupt
+
+    # -- at the end ----------------------------------------------------------------------------
+    def publish_best(self, kind: str, out: str | Path | None) -> Path:
+        """The run's best checkpoint, also copied to `out` (--out) when one is given."""
+        best = self.path / "best.pt"
+        if out:
+            from model import checkpoint
+
+            ck = checkpoint.load(best)
+            checkpoint.save(out, kind, ck["config"], ck["state_dict"], ck["meta"])
+        return best
+
+
+def step_lr(opt: torch.optim.Optimizer, lr: float, lr_drop: float, iters: int, it: int) -> None:
+    """The step schedule: `lr`, then 10x lower for the last (1 - lr_drop) of the iterations."""
+    for group in opt.param_groups:
+        group["lr"] = lr * (0.1 if it >= lr_drop * iters else 1.0)
 
 
 def _jsonable(d: dict) -> dict:

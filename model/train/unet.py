@@ -22,7 +22,7 @@ from model.data.dataset import PreparedDataset
 from model.nets.unet import SegModelConfig, UNet, UNetConfig
 from model.paths import resolve_dataset
 from model.train.data import channel_stats, crop, load_split
-from model.train.runs import Run, StopFlag, command_line, default_run_dir
+from model.train.runs import Run, StopFlag, command_line, default_run_dir, step_lr
 
 
 @dataclass
@@ -111,10 +111,8 @@ def train(args: UNetArgs, resume: bool = False, overwrite: bool = False, progres
                 wall = time.perf_counter() - t0
                 save_state()
                 bar.close()
-                print(f"interrupted at iteration {it}; continue with --resume (run {run.path})")
-                raise KeyboardInterrupt
-            for group in opt.param_groups:
-                group["lr"] = args.lr * (0.1 if it >= args.lr_drop * args.iters else 1.0)
+                run.interrupted(it)
+            step_lr(opt, args.lr, args.lr_drop, args.iters, it)
             which = torch.randint(N, (args.batch,), generator=gen)
             top = torch.randint(A - P + 1, (args.batch,), generator=gen)
             left = torch.randint(A - P + 1, (args.batch,), generator=gen)
@@ -143,8 +141,4 @@ def train(args: UNetArgs, resume: bool = False, overwrite: bool = False, progres
                 save_state()
     bar.close()
     save("final.pt", {"iter": it, "wall_s": round(wall, 1)})
-    best_path = run.path / "best.pt"
-    if args.out:
-        ck = checkpoint.load(best_path)
-        checkpoint.save(args.out, "unet", ck["config"], ck["state_dict"], ck["meta"])
-    return best_path
+    return run.publish_best("unet", args.out)
