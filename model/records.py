@@ -9,7 +9,11 @@ import json
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from model.env.grid import SUCCESS, TIMEOUT, Cell, chebyshev
+from model.rules import SUCCESS, TIMEOUT, Cell, chebyshev
+
+# A trajectory that stopped before its game ended (a policy probed along a shorter forced path,
+# a stored game still in play): not an outcome of the rules, only of a record.
+UNFINISHED = "unfinished"
 
 
 @dataclass(frozen=True)
@@ -55,7 +59,7 @@ class Trajectory:
     actor_kind: str            # "human" or "agent"
     game: GameSpec
     steps: list[Step] = field(default_factory=list)
-    outcome: str = ""          # success | out_of_moves | timeout
+    outcome: str = ""          # an Outcome value (success | out_of_moves | timeout | abandoned), or UNFINISHED
     practice: bool = False
 
     @property
@@ -80,8 +84,8 @@ class Trajectory:
 
     @property
     def step_ratio(self) -> float | None:
-        """Moves used over the fewest possible; defined for successful games only."""
-        return self.n_steps / self.game.difficulty if self.success else None
+        """The fewest possible moves (Chebyshev distance) over the moves used, in (0, 1]; successful games only."""
+        return self.game.difficulty / self.n_steps if self.success and self.n_steps else None
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

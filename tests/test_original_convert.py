@@ -12,7 +12,7 @@ import torch
 
 from app.cli import main
 from model import checkpoint
-from model.agents import original
+from model import original
 from model.nets.embedder import EmbedderConfig, PairEmbedder
 from model.nets.policy import AgentConfig, AirLocPolicy
 from model.nets.unet import SegModelConfig, UNet
@@ -249,3 +249,10 @@ def test_bad_normalisation_options(release, tmp_path, capsys, tiny_dataset):
     expect_error(capsys, release["agent"], "--stats-from", tiny_dataset.path, "--norm-mean", 0.5, 0.5, 0.5,
                  "--norm-std", 0.2, 0.2, 0.2, match="not both")
     expect_error(capsys, release["agent"], "--stats-from", tmp_path / "nope", match="not a prepared dataset")
+
+
+def test_the_converter_lives_in_model_original_and_its_old_path_still_works():
+    import model.agents.original as old
+    from model.original import release
+
+    assert old is release and original.convert is release.convert and original.REPOSITORY == release.REPOSITORY

@@ -171,7 +171,7 @@ def test_converted_agent_is_selectable_by_spec(dubai_dataset, reference, convert
 def test_files_saved_on_cuda_convert_on_a_cpu(tmp_path):
     """The embedders and the U-Net were saved on cuda:0; the import maps them to the CPU."""
     from model import checkpoint
-    from model.agents import original
+    from model import original
 
     for rel in ("embedder-rgb/doerch_embedder", "embedder-semseg/doerch_embedder", "unet/final_unet"):
         path = need(ORIGINAL / rel)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from model.env.grid import Cell, Grid
+from model.rules import Cell, Grid
 
 
 @dataclass

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from model.agents.base import Agent, GameContext, Observation
-from model.env.grid import N_ACTIONS, privileged_mask
+from model.rules import N_ACTIONS, privileged_mask
 
 
 def masked(p: np.ndarray, allowed: list[bool]) -> np.ndarray:

@@ -11,7 +11,7 @@ from model.paths import resolve_dataset, runs_dir
 
 
 def cmd_import_original(a: argparse.Namespace) -> int:
-    from model.agents import original
+    from model import original
 
     if a.stats_from and (a.norm_mean or a.norm_std):
         raise ValueError("give either --stats-from or --norm-mean/--norm-std, not both")

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from model.agents.base import Agent, Observation
-from model.env.grid import Cell
+from model.rules import Cell
 from model.nets.embedder import EmbedderModelConfig, PairEmbedder, load_pair_network, relative_offsets
 
 

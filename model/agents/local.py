@@ -14,7 +14,7 @@ import torch
 
 from model import checkpoint
 from model.agents.base import Agent, Observation
-from model.env.grid import N_ACTIONS
+from model.rules import N_ACTIONS
 from model.nets.embedder import EmbedderConfig, PairEmbedder
 from model.nets.policy import AgentConfig
 

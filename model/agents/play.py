@@ -7,9 +7,9 @@ import time
 import numpy as np
 
 from model.agents.base import Agent, GameContext, Observation
-from model.env.grid import SUCCESS, GameState
 from model.env.patches import patch_at
-from model.records import GameSpec, Step, Trajectory
+from model.records import UNFINISHED, GameSpec, Step, Trajectory
+from model.rules import JUMP, GameState
 
 
 def context_for(dataset, game: GameSpec, grid=None) -> GameContext:
@@ -53,10 +53,8 @@ def play(agent: Agent, ctx: GameContext, game: GameSpec, deterministic: bool = T
         t0 = time.perf_counter()
         cell = agent.jump(observe(ctx, state, fill, agent.needs_masks))
         think = (time.perf_counter() - t0) * 1000
-        state.position = tuple(cell)
-        state.path.append(state.position)
-        state.outcome = SUCCESS if state.position == state.goal else "out_of_moves"
-        traj.steps.append(Step(0, game.start, -1, state.position, think_ms=think))
+        state.jump(cell)
+        traj.steps.append(Step(0, game.start, JUMP, state.position, think_ms=think))
     else:
         while not state.done:
             obs = observe(ctx, state, fill, agent.needs_masks)
@@ -74,5 +72,5 @@ def play(agent: Agent, ctx: GameContext, game: GameSpec, deterministic: bool = T
             state.step(a)
             traj.steps.append(Step(len(traj.steps), before, a, state.position,
                                    probs=[float(x) for x in p], think_ms=think))
-    traj.outcome = state.outcome if state.done else "unfinished"
+    traj.outcome = state.outcome if state.done else UNFINISHED
     return traj

@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from scipy import ndimage
 
-from model.env.grid import Grid
+from model.rules import Grid
 
 
 @dataclass(frozen=True)

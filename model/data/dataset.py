@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from model.data.games import ListedGame, games_from_csv
-from model.env.grid import Grid
+from model.rules import Grid
 from model.records import GameSpec
 
 FORMAT_VERSION = 1

@@ -12,7 +12,7 @@ import io
 import random
 from dataclasses import dataclass
 
-from model.env.grid import Cell, Grid, chebyshev
+from model.rules import Cell, Grid, chebyshev
 
 GAME_COLUMNS = ["game_index", "area_id", "start_row", "start_col", "goal_row", "goal_col", "difficulty"]
 

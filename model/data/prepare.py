@@ -31,7 +31,7 @@ from model.data.areas import (ORIGINAL_RULE_WHITE_PX, AreaParams, area_boxes, pu
                               to_area, to_area_mask, worst_patch_nodata)
 from model.data.dataset import FORMAT_VERSION, SPLITS
 from model.data.games import draw_games, games_to_csv
-from model.env.grid import Grid
+from model.rules import Grid
 from model.io import atomic_write_text
 
 Image.MAX_IMAGE_PIXELS = 400_000_000  # large orthophoto tiles are legitimate input

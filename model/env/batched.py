@@ -12,9 +12,10 @@ import functools
 import numpy as np
 import torch
 
-from model.env.grid import ACTIONS, Grid
+from model.env import symmetry
 from model.env.patches import BLACK
 from model.env.rewards import check_reward, reward
+from model.rules import ACTIONS, Grid, Outcome
 
 
 def _one_thread(fn):
@@ -68,6 +69,8 @@ class BatchedEnv:
         self.goal = goal.long().clone()
         B = len(area)
         self.flip = torch.zeros(B, dtype=torch.long) if flip is None else flip.long()
+        if len(self.flip) and not bool(((self.flip >= 0) & (self.flip < symmetry.N_SYMMETRIES)).all()):
+            raise ValueError(f"flip codes are 0..{symmetry.N_SYMMETRIES - 1}, got {sorted(set(self.flip.tolist()))}")
         self.t = torch.zeros(B, dtype=torch.long)
         self.done = torch.zeros(B, dtype=torch.bool)
         self.success = torch.zeros(B, dtype=torch.bool)
@@ -89,33 +92,37 @@ class BatchedEnv:
         self.done |= reached | out
         return r, reached, out, active
 
+    def outcomes(self) -> list[Outcome]:
+        """Each game's outcome under the rules (model/rules.py): what GameState would say."""
+        out_of_moves = self.done & ~self.success
+        return [Outcome.SUCCESS if s else Outcome.OUT_OF_MOVES if o else Outcome.PLAYING
+                for s, o in zip(self.success.tolist(), out_of_moves.tolist())]
+
     # -- observations --------------------------------------------------------------------------
     def cell_index(self, cell: torch.Tensor) -> torch.Tensor:
         """Bank index of each (flipped-grid) cell: its unflipped row-major index, or the fill."""
         g = self.grid
         r, c = cell[:, 0], cell[:, 1]
         inside = (r >= 0) & (r < g.rows) & (c >= 0) & (c < g.cols)
-        r = torch.where(self.flip & 2 > 0, g.rows - 1 - r, r)
-        c = torch.where(self.flip & 1 > 0, g.cols - 1 - c, c)
+        r, c = symmetry.to_source(r, c, self.flip, g.rows, g.cols)
         return torch.where(inside, r * g.cols + c, torch.full_like(r, g.n_cells))
 
     def _gather(self, bank: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         # index_select on the rows of a flat view copies whole patches (advanced indexing on the
         # 5-D bank is an order of magnitude slower); each flip code's episodes are gathered and
-        # mirrored in one pass.
+        # transformed in one pass.
         N, K = bank.shape[:2]
         flat = bank.reshape(N * K, -1)
         rows = self.area * K + idx
         if self._flip_groups is None:
-            groups = [(torch.nonzero(self.flip == f).squeeze(1), dims)
-                      for f, dims in ((0, ()), (1, (-1,)), (2, (-2,)), (3, (-2, -1)))]
-            self._flip_groups = [(sel, dims) for sel, dims in groups if len(sel)]
-        if len(self._flip_groups) == 1 and not self._flip_groups[0][1]:
+            groups = [(torch.nonzero(self.flip == f).squeeze(1), f) for f in range(symmetry.N_SYMMETRIES)]
+            self._flip_groups = [(sel, f) for sel, f in groups if len(sel)]
+        if len(self._flip_groups) == 1 and self._flip_groups[0][1] == 0:
             return torch.index_select(flat, 0, rows).view(-1, *bank.shape[2:])
         out = torch.empty(len(rows), *bank.shape[2:], dtype=bank.dtype)
-        for sel, dims in self._flip_groups:
+        for sel, f in self._flip_groups:
             p = torch.index_select(flat, 0, rows[sel]).view(-1, *bank.shape[2:])
-            out.index_copy_(0, sel, p.flip(dims) if dims else p)
+            out.index_copy_(0, sel, symmetry.transform(p, f) if f else p)
         return out
 
     @_one_thread

@@ -12,14 +12,13 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from PIL import Image, ImageDraw
 
 from model.data.dataset import PreparedDataset
-from model.env.grid import N_ACTIONS, OUT_OF_MOVES, SUCCESS, GameState, Grid
+from model.env import ENV_ID, register, symmetry  # noqa: F401  (AiRLoc-v0 is registered on `import model`)
 from model.env.patches import BLACK, patch_at
+from model.env.render import render_game  # noqa: F401  (its old home: model.env.gym_env.render_game)
 from model.env.rewards import check_reward, reward
-
-ENV_ID = "AiRLoc-v0"
+from model.rules import N_ACTIONS, GameState, Grid, Outcome
 
 
 class AirLocEnv(gym.Env):
@@ -98,7 +97,7 @@ class AirLocEnv(gym.Env):
             start, goal = pairs[int(self.np_random.integers(len(pairs)))]
         else:
             options.pop("difficulty", None)
-        self.flip = int(options.pop("flip", 0))
+        self.flip = symmetry.check(options.pop("flip", 0), self.grid)
         if options:
             raise ValueError(f"unknown reset options: {sorted(options)}")
         self.state = GameState(self.grid, tuple(start), tuple(goal), self.max_moves)
@@ -109,7 +108,7 @@ class AirLocEnv(gym.Env):
             raise RuntimeError("call reset() before step()")
         s = self.state
         s.step(int(action))
-        success, failed = s.outcome == SUCCESS, s.outcome == OUT_OF_MOVES
+        success, failed = s.outcome == Outcome.SUCCESS, s.outcome == Outcome.OUT_OF_MOVES
         r = float(reward(self.reward_name, success, failed, s.difficulty))
         return self._obs(), r, success, failed, self._info()
 
@@ -117,46 +116,3 @@ class AirLocEnv(gym.Env):
         if self.state is None:
             return None
         return render_game(self._area(), self.grid, self.state.path, self.state.goal, self.flip)
-
-
-def render_game(area: np.ndarray, grid: Grid, path, goal, flip: int = 0, scale: int = 2) -> np.ndarray:
-    """RGB picture of the area with a one-cell margin, the grid, the path (blue) and the goal (red)."""
-    a = np.asarray(area[:3], np.float32)
-    if flip & 1:
-        a = a[:, :, ::-1]
-    if flip & 2:
-        a = a[:, ::-1, :]
-    img = (np.clip(a.transpose(1, 2, 0), 0, 1) * 255 + 0.5).astype(np.uint8)
-    m = grid.stride
-    canvas = Image.new("RGB", (grid.area_px + 2 * m, grid.area_px + 2 * m), (40, 40, 40))
-    canvas.paste(Image.fromarray(img), (m, m))
-    canvas = canvas.resize((canvas.width * scale, canvas.height * scale), Image.NEAREST)
-    d = ImageDraw.Draw(canvas)
-
-    def centre(cell):
-        top, left, h, w = grid.box(cell)
-        return ((left + m + w / 2) * scale, (top + m + h / 2) * scale)
-
-    def rect(cell, colour, width):
-        top, left, h, w = grid.box(cell)
-        d.rectangle([(left + m) * scale, (top + m) * scale, (left + m + w) * scale - 1,
-                     (top + m + h) * scale - 1], outline=colour, width=width)
-
-    for cell in grid.cells():
-        rect(cell, (255, 255, 255), 1)
-    rect(tuple(goal), (230, 40, 40), 3 * scale)
-    rect(tuple(path[0]), (40, 200, 80), 3 * scale)
-    pts = [centre(tuple(c)) for c in path]
-    if len(pts) > 1:
-        d.line(pts, fill=(40, 120, 255), width=2 * scale)
-    for p in pts:
-        d.ellipse([p[0] - 3 * scale, p[1] - 3 * scale, p[0] + 3 * scale, p[1] + 3 * scale], fill=(40, 120, 255))
-    return np.asarray(canvas)
-
-
-def register() -> None:
-    if ENV_ID not in gym.registry:
-        gym.register(id=ENV_ID, entry_point="model.env.gym_env:AirLocEnv")
-
-
-register()

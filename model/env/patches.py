@@ -1,37 +1,28 @@
 """What an actor sees at a cell: the patch of an on-grid cell, or the fill patch off the area.
 
-Flip augmentation mirrors the grid of patches: cells are mirrored and each patch is flipped.
-Flip codes: bit 0 mirrors left-right, bit 1 mirrors top-bottom (0..3).
+Flip augmentation shows the area under a symmetry (model/env/symmetry.py): cells are mapped and
+each patch is transformed. Flip codes: bit 0 mirrors left-right, bit 1 mirrors top-bottom (0..3);
+codes 4..7 (transposing) need a square grid.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from model.env.grid import Cell, Grid
+from model.env import symmetry
+from model.rules import Cell, Grid
 
 BLACK = (0.0, 0.0, 0.0)
 
 
 def unflip_cell(grid: Grid, cell: Cell, flip: int) -> Cell:
-    r, c = cell
-    if flip & 2:
-        r = grid.rows - 1 - r
-    if flip & 1:
-        c = grid.cols - 1 - c
-    return r, c
+    """The area's cell that the view cell `cell` shows under flip code `flip`."""
+    return symmetry.to_area_cell(grid, cell, flip)
 
 
 def flip_action(action: int, flip: int) -> int:
     """The action in the unflipped grid that matches `action` in the flipped one."""
-    from model.env.grid import ACTIONS
-
-    dr, dc = ACTIONS[action]
-    if flip & 2:
-        dr = -dr
-    if flip & 1:
-        dc = -dc
-    return ACTIONS.index((dr, dc))
+    return symmetry.action_to_area(action, flip)
 
 
 def patch_at(area: np.ndarray, grid: Grid, cell: Cell, fill=BLACK, flip: int = 0) -> np.ndarray:
@@ -44,8 +35,4 @@ def patch_at(area: np.ndarray, grid: Grid, cell: Cell, fill=BLACK, flip: int = 0
         return np.broadcast_to(np.asarray(fill, np.float32).reshape(-1, 1, 1)[:C], (C, grid.patch, grid.patch)).astype(np.float32)
     top, left, h, w = grid.box(unflip_cell(grid, cell, flip))
     p = np.asarray(area[:, top:top + h, left:left + w], dtype=np.float32)
-    if flip & 1:
-        p = p[:, :, ::-1]
-    if flip & 2:
-        p = p[:, ::-1, :]
-    return np.ascontiguousarray(p)
+    return np.ascontiguousarray(symmetry.transform(p, flip))

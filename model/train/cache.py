@@ -22,17 +22,14 @@ from tqdm import tqdm
 
 from model.io import atomic_write_bytes
 
+from model.env import symmetry
 from model.env.batched import BatchedEnv
 from model.nets.policy import AirLocPolicy
 
 
 def flip_patches(p: torch.Tensor, flip: int) -> torch.Tensor:
-    """Flip code 0..3 applied to [..., P, P] patches, as BatchedEnv and patch_at do."""
-    if flip & 1:
-        p = p.flip(-1)
-    if flip & 2:
-        p = p.flip(-2)
-    return p
+    """Flip code `flip` applied to [..., P, P] patches, as BatchedEnv and patch_at do."""
+    return symmetry.transform(p, flip)
 
 
 @dataclass

@@ -15,7 +15,8 @@ import numpy as np
 import torch
 
 from model.data.dataset import DatasetError, PreparedDataset
-from model.env.grid import Grid
+from model.env import symmetry
+from model.rules import Grid
 
 
 @dataclass
@@ -48,26 +49,25 @@ def channel_stats(areas: torch.Tensor) -> tuple[tuple[float, ...], tuple[float, 
 
 def crop(images: torch.Tensor, which: torch.Tensor, top: torch.Tensor, left: torch.Tensor, size: int,
          flip: torch.Tensor | None = None) -> torch.Tensor:
-    """[n, C, size, size] crops of images[which] at (top, left); flip bit 0 mirrors left-right,
-    bit 1 top-bottom (each crop is flipped in place, as a flipped area shows it)."""
+    """[n, C, size, size] crops of images[which] at (top, left), each shown under its flip code
+    (model/env/symmetry.py: bit 0 mirrors left-right, bit 1 top-bottom), as a flipped area shows it."""
     ar = torch.arange(size)
-    rows = top[:, None] + ar
-    cols = left[:, None] + ar
+    y, x = ar[None, :, None], ar[None, None, :]                     # [1, size, 1], [1, 1, size]
     if flip is not None:
-        rows = torch.where((flip & 2 > 0)[:, None], top[:, None] + size - 1 - ar, rows)
-        cols = torch.where((flip & 1 > 0)[:, None], left[:, None] + size - 1 - ar, cols)
+        y, x = symmetry.to_source(y, x, flip[:, None, None], size, size)
+    rows, cols = top[:, None, None] + y, left[:, None, None] + x    # broadcast to [n, size, size]
     C = images.shape[1]
     return images[which[:, None, None, None], torch.arange(C)[None, :, None, None],
-                  rows[:, None, :, None], cols[:, None, None, :]]
+                  rows[:, None], cols[:, None]]
 
 
 def flip_offsets(offsets: list[tuple[int, int]]) -> torch.Tensor:
     """[4, K]: the class index that class k becomes under each flip code."""
     index = {o: k for k, o in enumerate(offsets)}
-    table = torch.empty(4, len(offsets), dtype=torch.long)
-    for f in range(4):
-        for k, (dr, dc) in enumerate(offsets):
-            table[f, k] = index[(-dr if f & 2 else dr, -dc if f & 1 else dc)]
+    table = torch.empty(symmetry.N_FLIPS, len(offsets), dtype=torch.long)
+    for f in range(symmetry.N_FLIPS):
+        for k, o in enumerate(offsets):
+            table[f, k] = index[symmetry.delta_to_view(o, f)]
     return table
 
 

@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -21,7 +22,7 @@ from tqdm import tqdm
 
 from model import checkpoint
 from model.data.dataset import PreparedDataset
-from model.env.grid import ACTIONS
+from model.rules import ACTIONS
 from model.nets.embedder import EmbedderConfig, EmbedderModelConfig, PairEmbedder, load_pair_network
 from model.paths import resolve_dataset
 from model.train.data import PairSampler, SplitData, channel_stats, grid_pairs, load_split
@@ -30,20 +31,34 @@ from model.train.runs import Run, StopFlag, command_line, default_run_dir, step_
 
 @dataclass
 class EmbedderArgs:
-    dataset: str                   # prepared dataset (name under datasets/ or a path)
-    seg: str = "none"              # "gt": 4th input channel = ground-truth building mask
-    iters: int = 6000              # optimiser steps
-    batch: int = 256               # pairs per step
-    lr: float = 1e-3               # Adam
-    lr_drop: float = 0.75          # after this fraction of --iters the learning rate drops 10x (1: never)
-    offsets: str = "any"           # "any": pairs at any pixel position; "grid": grid cells only
-    flips: bool = True             # random flips (both patches and the label) as augmentation
+    dataset: str
+    """prepared dataset (folder, or name under datasets/); trains on its train split"""
+    seg: Literal["none", "gt"] = "none"
+    """gt: add the ground-truth building mask as a 4th input channel"""
+    iters: int = 6000
+    """optimiser steps"""
+    batch: int = 256
+    """pairs per step"""
+    lr: float = 1e-3
+    """Adam learning rate"""
+    lr_drop: float = 0.75
+    """after this fraction of --iters the learning rate drops 10x (1: never)"""
+    offsets: Literal["any", "grid"] = "any"
+    """cut pairs at any pixel position, or on grid cells only"""
+    flips: bool = True
+    """random flips of both patches and the label (--no-flips: no flip augmentation)"""
     val_every: int = 250
-    save_every: int = 500          # resumable state every this many steps
+    """validate every N steps"""
+    save_every: int = 500
+    """save resumable state every N steps"""
     seed: int = 0
-    threads: int = 1               # torch intra-op threads (1: robust on a busy machine)
-    run: str = ""                  # run folder (default runs/embedder-<dataset>[-seg])
-    out: str = ""                  # also copy the best checkpoint here
+    """seed of every random draw (games, pairs, initial weights)"""
+    threads: int = 1
+    """torch threads (1 is faster on a busy machine)"""
+    run: str = ""
+    """run folder (default runs/embedder-<dataset>[-seg])"""
+    out: str = ""
+    """also copy the best checkpoint to this path"""
 
 
 def neighbour_offsets() -> list[tuple[int, int]]:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import torch
 
@@ -27,20 +28,35 @@ from model.train.embedder import train_pair_classifier
 @dataclass
 class GlobalArgs:
     dataset: str
-    seg: str = "none"
+    """prepared dataset (folder, or name under datasets/); trains on its train split"""
+    seg: Literal["none", "gt"] = "none"
+    """gt: add the ground-truth building mask as a 4th input channel"""
     iters: int = 3000
+    """optimiser steps"""
     batch: int = 256
+    """pairs per step"""
     lr: float = 1e-3
-    lr_drop: float = 0.75          # after this fraction of --iters the learning rate drops 10x (1: never)
-    offsets: str = "any"           # "any": pairs at any pixel position; "grid": grid cells only
+    """Adam learning rate"""
+    lr_drop: float = 0.75
+    """after this fraction of --iters the learning rate drops 10x (1: never)"""
+    offsets: Literal["any", "grid"] = "any"
+    """cut pairs at any pixel position, or on grid cells only"""
     flips: bool = True
-    init_embedder: str = ""        # start from this embedder checkpoint (all but the output layer)
+    """random flips of both patches and the label (--no-flips: no flip augmentation)"""
+    init_embedder: str = ""
+    """start from this embedder checkpoint's weights (all but the output layer)"""
     val_every: int = 250
+    """validate every N steps"""
     save_every: int = 500
+    """save resumable state every N steps"""
     seed: int = 0
+    """seed of every random draw (games, pairs, initial weights)"""
     threads: int = 1
+    """torch threads (1 is faster on a busy machine)"""
     run: str = ""
+    """run folder (default runs/global-<dataset>[-seg])"""
     out: str = ""
+    """also copy the best checkpoint to this path"""
 
 
 def inside_mask(offsets: list[tuple[int, int]], start: torch.Tensor, rows: int, cols: int) -> torch.Tensor:

@@ -20,8 +20,9 @@ With a frozen embedder (the default) every embedding is looked up in a cache bui
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -30,12 +31,12 @@ from tqdm import tqdm
 from model import checkpoint
 from model.data.dataset import PreparedDataset
 from model.env.batched import BatchedEnv, patch_bank
-from model.env.grid import Grid
 from model.env.rewards import check_reward
 from model.nets.embedder import load_pair_network
 from model.nets.policy import AgentConfig, AirLocPolicy
 from model.nets.position import PositionConfig
 from model.paths import resolve_dataset, runs_dir
+from model.rules import Grid
 from model.train.cache import CachedEmbedder, LiveEmbedder, cached_embeddings
 from model.train.data import load_split
 from model.train.runs import Run, StopFlag, command_line, default_run_dir, step_lr
@@ -43,37 +44,70 @@ from model.train.runs import Run, StopFlag, command_line, default_run_dir, step_
 
 @dataclass
 class ReinforceArgs:
-    dataset: str                    # prepared dataset (name under datasets/ or a path)
-    embedder: str                   # pretrained embedder checkpoint (kind "embedder")
-    unet: str = ""                  # U-Net checkpoint, for seg="unet"
-    reward: str = "simple"          # simple | complex | per_step (model/env/rewards.py)
-    iters: int = 6000               # REINFORCE iterations (one Adam step each)
-    batch: int = 64                 # episodes per iteration
-    lr: float = 1e-4                # Adam
-    lr_drop: float = 1.0            # after this fraction of --iters the learning rate drops 10x (1: never)
+    dataset: str
+    """prepared dataset (folder, or name under datasets/); trains on its train split"""
+    embedder: str
+    """pretrained embedder checkpoint, kind "embedder" (airloc train embedder)"""
+    unet: str = ""
+    """U-Net checkpoint, for --seg unet (airloc train unet)"""
+    reward: Literal["simple", "complex", "per_step"] = "simple"
+    """reward scheme (model/env/rewards.py)"""
+    iters: int = 6000
+    """REINFORCE iterations (one Adam step each)"""
+    batch: int = 64
+    """episodes per iteration"""
+    lr: float = 1e-4
+    """Adam learning rate"""
+    lr_drop: float = 1.0
+    """after this fraction of --iters the learning rate drops 10x (1: never)"""
     gamma: float = 0.9
-    max_moves: int = 10             # T
-    entropy: float = 0.0            # entropy bonus coefficient (0: none, as the thesis)
-    norm_group: str = "initial"     # "initial" | "current" | "none" (see the module docstring)
-    difficulty: str = "uniform"     # "uniform": difficulty uniform, then a pair; "pairs": uniform over pairs
-    freeze_embedder: bool = True    # False: fine-tune the embedder (live embeddings, slower)
+    """discount"""
+    max_moves: int = 10
+    """T, moves per training game"""
+    entropy: float = 0.0
+    """entropy bonus coefficient (0: none, as the thesis)"""
+    norm_group: Literal["initial", "current", "none"] = "initial"
+    """return normalisation groups: the game's initial distance, the distance at each move (the
+    original code), or no normalisation (see the module docstring)"""
+    difficulty: Literal["uniform", "pairs"] = "uniform"
+    """training games: uniform difficulty then a pair, or uniform over pairs"""
+    freeze_embedder: bool = field(default=True, metadata={"flag": "--fine-tune"})
+    """--fine-tune: train the embedder too (live embeddings, slower: no cache)"""
     residual: bool = True
-    use_lstm: bool = True
-    use_position: bool = True
-    use_rgb: bool = True
-    logits_in_input: bool = True
-    seg: str = "none"               # none | gt | unet
-    off_area_fill: str = "black"    # "black" or "mean" (the training split's mean colour)
-    init: str = ""                  # start from this agent checkpoint's weights (e.g. to fine-tune it)
+    """--no-residual: do not add the embedder's logits to the head's"""
+    use_lstm: bool = field(default=True, metadata={"flag": "--no-lstm"})
+    """--no-lstm: feed-forward core, no memory"""
+    use_position: bool = field(default=True, metadata={"flag": "--no-position"})
+    """--no-position: no position encoding"""
+    use_rgb: bool = field(default=True, metadata={"flag": "--no-rgb"})
+    """--no-rgb: RGB input replaced by zeros (with --seg)"""
+    logits_in_input: bool = field(default=True, metadata={"flag": "--no-logits-input"})
+    """--no-logits-input: do not feed the embedder's logits to the core"""
+    seg: Literal["none", "gt", "unet"] = "none"
+    """segmentation channel: none, ground truth, or predicted by --unet"""
+    off_area_fill: Literal["black", "mean"] = "black"
+    """what an off-area cell shows: black, or the training split's mean colour"""
+    init: str = ""
+    """start from this agent checkpoint's weights (e.g. to fine-tune it)"""
     val_every: int = 250
-    val_flips: int = 4              # choose best.pt by val success over the val games under this many flips
-    save_every: int = 1000          # resumable state every this many iterations
+    """validate every N iterations"""
+    val_flips: Literal[1, 2, 3, 4] = 4
+    """choose the best checkpoint by val success over the val games under this many flip codes
+    (4: 4x the games, less noise; 1: the fixed list only)"""
+    save_every: int = 500
+    """save resumable state every N iterations"""
     seed: int = 0
-    threads: int = 1                # torch intra-op threads (1: small ops; robust on a busy machine)
-    cache_dir: str = ""             # where the frozen embedder's embeddings are kept ("": runs/cache; "off": nowhere)
-    name: str = "airloc"            # the agent's name in evaluation tables
-    run: str = ""                   # run folder (default runs/agent-<dataset>-<name>)
-    out: str = ""                   # also copy the best checkpoint here
+    """seed of every random draw (games, actions, initial weights)"""
+    threads: int = 1
+    """torch threads (1 is faster on a busy machine: small ops)"""
+    cache_dir: str = ""
+    """keep the frozen embedder's cached embeddings here (default runs/cache; 'off': nowhere)"""
+    name: str = "airloc"
+    """the agent's name in evaluation tables"""
+    run: str = ""
+    """run folder (default runs/agent-<dataset>-<name>)"""
+    out: str = ""
+    """also copy the best checkpoint to this path"""
 
 
 # -- returns and their normalisation ------------------------------------------------------------

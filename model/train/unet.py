@@ -28,18 +28,31 @@ from model.train.runs import Run, StopFlag, command_line, default_run_dir, step_
 @dataclass
 class UNetArgs:
     dataset: str
+    """prepared dataset (folder, or name under datasets/); trains on its train split"""
     iters: int = 2000
-    batch: int = 64                # patches per step
-    lr: float = 1e-3               # Adam
-    lr_drop: float = 1.0           # after this fraction of --iters the learning rate drops 10x (1: never)
-    base: int = 4                  # widths base .. 16 base (4: the original release's size)
+    """optimiser steps"""
+    batch: int = 64
+    """patches per step"""
+    lr: float = 1e-3
+    """Adam learning rate"""
+    lr_drop: float = 1.0
+    """after this fraction of --iters the learning rate drops 10x (1: never)"""
+    base: int = 4
+    """U-Net width: channels base .. 16 base (4: the original release's size)"""
     flips: bool = True
+    """random flips of patch and mask (--no-flips: no flip augmentation)"""
     val_every: int = 250
+    """validate every N steps"""
     save_every: int = 500
+    """save resumable state every N steps"""
     seed: int = 0
+    """seed of every random draw (games, pairs, initial weights)"""
     threads: int = 1
+    """torch threads (1 is faster on a busy machine)"""
     run: str = ""
+    """run folder (default runs/unet-<dataset>)"""
     out: str = ""
+    """also copy the best checkpoint to this path"""
 
 
 def normalise(x: torch.Tensor, cfg: SegModelConfig) -> torch.Tensor:

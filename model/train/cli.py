@@ -1,0 +1,96 @@
+"""The trainers' command lines, generated from their `Args` dataclasses: one place for each
+hyperparameter's default, type, choices and help text.
+
+A trainer declares its hyperparameters CleanRL style, each field followed by its help string:
+
+    @dataclass
+    class EmbedderArgs:
+        dataset: str
+        \"\"\"prepared dataset (folder, or name under datasets/)\"\"\"
+        seg: Literal["none", "gt"] = "none"
+        \"\"\"gt: add the ground-truth building mask as a 4th input channel\"\"\"
+        flips: bool = True
+        \"\"\"flip augmentation\"\"\"
+
+and `add_arguments(parser, EmbedderArgs)` turns that into `dataset` (the first field without a
+default is positional, any later one a required option), `--seg {none,gt}` (choices from the
+Literal) and `--no-flips` (a bool that defaults to True is switched off by `--no-<name>`; one
+that defaults to False is switched on by `--<name>`). A field's `metadata={"flag": "--x"}`
+names its option where the rule would not (kept for flags older than this generator).
+`from_namespace(EmbedderArgs, parsed)` builds the dataclass back.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import textwrap
+import typing
+from typing import Literal
+
+
+def field_docs(cls) -> dict[str, str]:
+    """Each field's help: the string literal right after its declaration in the class body."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError, SyntaxError):     # no source (frozen, interactive): no help
+        return {}
+    body = next((n.body for n in ast.walk(tree) if isinstance(n, ast.ClassDef) and n.name == cls.__name__), [])
+    docs = {}
+    for node, after in zip(body, body[1:]):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant) and isinstance(after.value.value, str)):
+            docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+def _option(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_arguments(parser: argparse.ArgumentParser, cls) -> None:
+    """One argument per field of the dataclass `cls` (see the module docstring)."""
+    hints, docs = typing.get_type_hints(cls), field_docs(cls)
+    positional_done = False
+    for f in dataclasses.fields(cls):
+        tp, help_ = hints[f.name], docs.get(f.name, "").replace("%", "%%")
+        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        default = f.default if f.default is not dataclasses.MISSING else (
+            None if required else f.default_factory())
+        flag = f.metadata.get("flag")
+        if tp is bool:
+            if required:
+                raise TypeError(f"{cls.__name__}.{f.name}: a flag needs a default")
+            flag = flag or (f"--no-{f.name.replace('_', '-')}" if default else _option(f.name))
+            help_ = help_.removeprefix(f"{flag}: ")     # a doc that starts by naming its flag
+            parser.add_argument(flag, dest=f.name, action="store_false" if default else "store_true",
+                                help=help_ or None)
+            continue
+        kwargs: dict = {"help": help_}
+        if typing.get_origin(tp) is Literal:
+            choices = typing.get_args(tp)
+            kwargs.update(type=type(choices[0]), choices=list(choices))
+        elif tp in (int, float, str):
+            kwargs["type"] = tp
+        else:
+            raise TypeError(f"{cls.__name__}.{f.name}: no command-line form for {tp!r}")
+        if required and not positional_done:
+            positional_done = True
+            parser.add_argument(f.name, **kwargs)
+            continue
+        if required:
+            kwargs["required"] = True
+        else:
+            kwargs["default"] = default
+            if default not in ("", None):
+                shown = f"{default:g}" if isinstance(default, float) else default
+                kwargs["help"] = f"{help_} (default {shown})" if help_ else f"default {shown}"
+        parser.add_argument(flag or _option(f.name), dest=f.name, **kwargs)
+
+
+def from_namespace(cls, ns: argparse.Namespace):
+    """The dataclass `cls` from parsed arguments (other attributes of `ns` are ignored)."""
+    return cls(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(cls)})
+
