@@ -35,7 +35,8 @@ def test_summary_follows_the_definitions():
     s = summarize(GAMES)
     assert s.games == 4 and s.successes == 2
     assert s.success_pct == 50.0
-    assert s.step_ratio == pytest.approx((1 / 1 + 4 / 2) / 2)          # successful games only
+    assert s.step_ratio == pytest.approx((1 / 1 + 2 / 4) / 2)          # successful games only: distance / moves
+    assert s.moves_per_distance == pytest.approx((1 / 1 + 4 / 2) / 2)  # its inverse view, own name
     assert s.steps == pytest.approx((1 + 4 + 10 + 10) / 4)              # all games
     # failed games only: game 3 ends at (0, 1), goal (3, 3): max(3, 2) = 3; game 4 ends at (1, 3), goal (2, 3): 1
     assert s.residual_distance == pytest.approx((3 + 1) / 2)

@@ -1,4 +1,4 @@
-"""`airloc eval` (agents on the fixed game lists) and `airloc inspect` (what the work's figures show)."""
+"""`airloc eval` (agents on the fixed game lists, or the dense protocol) and `airloc inspect` (what the work's figures show)."""
 
 from __future__ import annotations
 
@@ -34,15 +34,54 @@ def cmd_eval(a: argparse.Namespace) -> int:
 
     _threads(a.threads)
     ds = PreparedDataset.open(resolve_dataset(a.dataset))
+    if a.protocol == "dense":
+        return _eval_dense(a, ds)
+    if a.pairs_per_difficulty is not None:
+        raise ValueError("--pairs-per-difficulty belongs to --protocol dense")
     out = Path(a.out) if a.out else runs_dir() / "eval" / f"{ds.name}-{a.split}"
-    opts = EvalOptions(split=a.split, max_moves=tuple(a.T), stochastic=a.stochastic, seeds=a.seeds,
-                       overwrite=a.overwrite, progress=not a.quiet)
+    opts = EvalOptions(split=a.split, max_moves=tuple(a.T), stochastic=a.stochastic,
+                       seeds=5 if a.seeds is None else a.seeds, overwrite=a.overwrite, progress=not a.quiet)
     report = evaluate(ds, a.agents, out, opts)
     if a.json:
         print(json.dumps(report, indent=1))
     else:
         print(markdown_report(report))
         print(f"written to {out} (eval.json, results.md, trajectories/)", file=sys.stderr)
+    return 0
+
+
+def _groups(values: list[str] | None) -> tuple:
+    out = []
+    for v in values or []:
+        name, sep, members = v.partition("=")
+        names = tuple(m for m in members.split(",") if m)
+        if not sep or not name or len(names) < 2:
+            raise ValueError(f"--group {v!r}: give NAME=AGENT,AGENT[,...] (agent names, at least two)")
+        out.append((name, names))
+    return tuple(out)
+
+
+def _eval_dense(a: argparse.Namespace, ds) -> int:
+    import time
+
+    from model.eval.dense import DenseOptions, evaluate_dense
+    from model.eval.tables import dense_markdown
+
+    k = a.pairs_per_difficulty
+    out = Path(a.out) if a.out else runs_dir() / "eval" / (f"{ds.name}-{a.split}-dense" + (f"-k{k}" if k else ""))
+    opts = DenseOptions(split=a.split, max_moves=tuple(a.T), per_difficulty=k, pair_seed=a.pair_seed,
+                        stochastic=a.stochastic, seeds=1 if a.seeds is None else a.seeds, resamples=a.resamples,
+                        bootstrap_seed=a.bootstrap_seed, reference=a.reference, groups=_groups(a.group),
+                        overwrite=a.overwrite,
+                        progress=not a.quiet)
+    t0 = time.perf_counter()
+    report = evaluate_dense(ds, a.agents, out, opts)
+    if a.json:
+        print(json.dumps(report, indent=1))
+    else:
+        print(dense_markdown(report))
+    print(f"written to {out} (dense.json, dense.md, dense/, fixed/) in {time.perf_counter() - t0:.0f} s",
+          file=sys.stderr)
     return 0
 
 
@@ -103,8 +142,24 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--T", type=int, nargs="+", default=[10], help="move budgets T (default 10)")
     p.add_argument("--stochastic", action="store_true",
                    help="sample moves from each policy (seeded) instead of taking the argmax")
-    p.add_argument("--seeds", type=int, default=5,
-                   help="seeds per sampled agent (Privileged Random is always sampled; default 5)")
+    p.add_argument("--seeds", type=int, default=None,
+                   help="seeds per sampled agent (Privileged Random is always sampled; default 5, "
+                        "with --protocol dense 1: every dense game has its own random stream)")
+    p.add_argument("--protocol", choices=["fixed", "dense"], default="fixed",
+                   help="fixed: the dataset's fixed game lists (default). dense: every start/goal pair (or "
+                        "--pairs-per-difficulty K per difficulty per area) under the 8 symmetries of each area, "
+                        "paired across agents, with cluster-bootstrap intervals over source images, plus the "
+                        "fixed lists with McNemar's test for every agent pair (docs/evaluation.md)")
+    p.add_argument("--pairs-per-difficulty", type=int, metavar="K",
+                   help="dense: K start/goal pairs per difficulty per area, drawn with --pair-seed (default: all)")
+    p.add_argument("--pair-seed", type=int, default=0, help="dense: the seed that draws the K pairs (default 0)")
+    p.add_argument("--resamples", type=int, default=2000, help="dense: bootstrap resamples (default 2000)")
+    p.add_argument("--bootstrap-seed", type=int, default=0, help="dense: bootstrap seed (default 0)")
+    p.add_argument("--group", action="append", metavar="NAME=A,B,...",
+                   help="dense: also report the mean of these agents as one row, e.g. one agent's training seeds "
+                        "(success per game averaged over them; with the sd over them), paired with every other agent")
+    p.add_argument("--reference", metavar="NAME",
+                   help="dense: the agent every other is compared with in the first paired table (default: first)")
     p.add_argument("--out", help="output folder (default runs/eval/<dataset>-<split>)")
     p.add_argument("--overwrite", action="store_true", help="redo runs already in --out")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: timings are per core)")

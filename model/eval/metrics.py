@@ -1,7 +1,10 @@
 """The thesis's metrics, computed from game records (`model.records.Trajectory`) only.
 
 success %            share of games that end on the goal cell
-step ratio           successful games only: moves made / Chebyshev distance start -> goal
+step ratio           successful games only: Chebyshev distance start -> goal / moves made, in (0, 1],
+                     1 = a shortest path (the work's definition; higher is better)
+moves per distance   successful games only: moves made / Chebyshev distance (>= 1; the inverse view,
+                     kept under its own name)
 steps                all games: moves made
 residual distance    failed games only: Chebyshev distance final cell -> goal
 ms per action        mean wall time an agent took to choose a move (humans: reaction time)
@@ -40,6 +43,27 @@ def _step_time_ms(step) -> float | None:
     return step.think_ms if step.think_ms is not None else step.reaction_ms
 
 
+def is_jump(t: Trajectory) -> bool:
+    """A Global-baseline game: one jump (action -1) instead of walking moves."""
+    return any(s.action < 0 for s in t.steps)
+
+
+def step_ratio(t: Trajectory) -> float | None:
+    """Chebyshev distance start -> goal / moves made, on a successful walking game; else None.
+
+    A jump (the Global baseline) is not a path, so it has no step ratio (it would be d / 1)."""
+    if not t.success or is_jump(t) or not t.steps:
+        return None
+    return t.game.difficulty / t.n_steps
+
+
+def moves_per_distance(t: Trajectory) -> float | None:
+    """Moves made / Chebyshev distance start -> goal, on a successful walking game; else None."""
+    if not t.success or is_jump(t) or not t.steps:
+        return None
+    return t.n_steps / t.game.difficulty
+
+
 @dataclass
 class Summary:
     """Metrics over a set of games. Means are None where no game qualifies (e.g. no failures)."""
@@ -48,11 +72,12 @@ class Summary:
     successes: int
     success_pct: float | None
     success_ci95: tuple[float, float] | None      # in percent
-    step_ratio: float | None
+    step_ratio: float | None                      # distance / moves over successful walking games, in (0, 1]
     steps: float | None
     residual_distance: float | None
     ms_per_action: float | None
     by_difficulty: dict[int, dict] = field(default_factory=dict)   # d -> {games, successes, success_pct, success_ci95}
+    moves_per_distance: float | None = None       # moves / distance over the same games (not the step ratio)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -84,11 +109,12 @@ def summarize(trajectories: list[Trajectory]) -> Summary:
         by_d[d] = {"games": nd, "successes": kd, "success_pct": pd, "success_ci95": cid}
     return Summary(
         games=n, successes=k, success_pct=pct, success_ci95=ci,
-        step_ratio=_mean(t.step_ratio for t in trajectories if t.success),
+        step_ratio=_mean(step_ratio(t) for t in trajectories),
         steps=_mean(t.n_steps for t in trajectories),
         residual_distance=_mean(t.residual_distance for t in trajectories if not t.success),
         ms_per_action=_mean(_step_time_ms(s) for t in trajectories for s in t.steps),
-        by_difficulty=by_d)
+        by_difficulty=by_d,
+        moves_per_distance=_mean(moves_per_distance(t) for t in trajectories))
 
 
 def success_spread(per_seed: list[list[Trajectory]]) -> float | None:

@@ -12,6 +12,8 @@ def _f(v, digits: int) -> str:
 def play_label(r: dict) -> str:
     if r["play"] == "deterministic":
         return "argmax"
+    if r["play"] == "group":
+        return f"mean of {len(r.get('modes') or [])}"
     sd = r.get("success_sd_over_seeds")
     return f"sampled, {r['seeds']} seed{'s' * (r['seeds'] != 1)}" + (f" (sd {sd:.1f})" if sd is not None else "")
 
@@ -30,10 +32,11 @@ def main_table(results: list[dict]) -> list[str]:
         ci = s["success_ci95"]
         games = f"{s['games'] // r['seeds']} × {r['seeds']}" if r["seeds"] else str(s["games"])
         rows.append([r["agent"], play_label(r), str(r["T"]), games, _f(s["success_pct"], 1),
-                     f"{ci[0]:.1f}–{ci[1]:.1f}" if ci else DASH, _f(s["step_ratio"], 2), _f(s["steps"], 2),
+                     f"{ci[0]:.1f}–{ci[1]:.1f}" if ci else DASH, _f(s["step_ratio"], 2),
+                     _f(s.get("moves_per_distance"), 2), _f(s["steps"], 2),
                      _f(s["residual_distance"], 2), _f(s["ms_per_action"], 2)])
-    return _table(["Agent", "Play", "T", "Games", "Success %", "95% CI", "Step ratio", "Steps", "Residual dist.",
-                   "ms / action"], rows, ["l", "l"] + ["r"] * 8)
+    return _table(["Agent", "Play", "T", "Games", "Success %", "95% CI", "Step ratio", "Moves per distance", "Steps",
+                   "Residual dist.", "ms / action"], rows, ["l", "l"] + ["r"] * 9)
 
 
 def difficulty_table(results: list[dict]) -> list[str]:
@@ -52,12 +55,129 @@ def markdown_report(report: dict) -> str:
     games = {r["T"]: r["summary"]["games"] for r in results if r["play"] == "deterministic"}
     lines = [f"# Evaluation: {cfg.get('dataset', '?')} ({cfg.get('split', '?')} split)", "",
              f"Dataset hash `{str(cfg.get('dataset_hash', ''))[:16]}`. "
-             "Success % with its Wilson 95% interval; step ratio over successful games only (moves / "
-             "Chebyshev distance); steps over all games; residual distance (Chebyshev, final cell to goal) "
-             "over failed games only; time per action is the agent's wall time to choose a move. "
+             "Success % with its Wilson 95% interval; step ratio over successful games only (Chebyshev "
+             "distance / moves, in (0, 1], 1 = a shortest path; none for the Global baseline's jump); moves per "
+             "distance is its inverse view over the same games (moves / distance, mean of the per-game ratios); "
+             "steps (moves) over all games; residual distance (Chebyshev, final cell to goal) over failed games "
+             "only; time per action is the agent's wall time to choose a move. "
              "Sampled rows pool all their seeds (games × seeds); sd is the standard deviation of success % over seeds.", ""]
     if games:
         lines += [f"Games per deterministic run: " + ", ".join(f"{n} at T = {T}" for T, n in sorted(games.items())), ""]
     lines += ["## Results", ""] + main_table(results) + ["", "## Success % per difficulty (Chebyshev distance)", ""]
     lines += difficulty_table(results)
+    return "\n".join(lines) + "\n"
+
+
+# -- the dense protocol's report (model/eval/dense.py) -------------------------------------------------
+
+def _ci_pct(ci, signed: bool = False) -> str:
+    if not ci:
+        return DASH
+    if signed or ci[0] < 0:
+        return f"{ci[0]:+.1f} to {ci[1]:+.1f}"
+    return f"{ci[0]:.1f}–{ci[1]:.1f}"
+
+
+def _ci2(ci) -> str:
+    return f"{ci[0]:.2f}–{ci[1]:.2f}" if ci else DASH
+
+
+def _p(p) -> str:
+    return DASH if p is None else (f"{p:.3f}" if p >= 0.001 else f"{p:.1e}")
+
+
+def _dense_play(r: dict) -> str:
+    if r["play"] == "deterministic":
+        return "argmax"
+    if r["play"] == "group":
+        g = r.get("group") or {}
+        sd = [f"{w} sd {g[k]:.1f}" for w, k in (("dense", "dense_sd"), ("fixed", "fixed_sd")) if g.get(k) is not None]
+        return f"mean of {len(r['modes'])}: {', '.join(r['modes'])}" + (f" ({'; '.join(sd)})" if sd else "")
+    return "sampled, " + ", ".join(r["modes"])
+
+
+def dense_main_table(rep: dict) -> list[str]:
+    rows = []
+    for r in rep["results"]:
+        d, f = r["dense"], r["fixed"]
+        s = d["summary"]
+        fs = f["summary"] if f else None
+        rows.append([r["agent"], _dense_play(r), str(r["T"]),
+                     str(fs["games"] // max(1, len(r["modes"]) if r["play"] != "deterministic" else 1)) if fs else DASH, _f(fs["success_pct"] if fs else None, 1),
+                     _ci_pct(fs["success_ci95"]) if fs and r["play"] != "group" else DASH,
+                     str(d["games"]), _f(d["success_pct"], 1), _ci_pct(d["success_ci95_source_images"]),
+                     _ci_pct(d["success_ci95_areas"]), _f(d["step_ratio"], 2), _ci2(d["step_ratio_ci95_source_images"]),
+                     _f(s["steps"], 2), _f(s["residual_distance"], 2), _f(s["ms_per_action"], 2),
+                     _f(r.get("wall_s"), 0)])
+    return _table(["Agent", "Play", "T", "Fixed games", "Fixed success %", "95% CI (Wilson)", "Dense games",
+                   "Dense success %", "95% CI (source images)", "95% CI (areas)", "Step ratio", "95% CI (source images)",
+                   "Steps", "Residual dist.", "ms / action", "Run s"], rows, ["l", "l"] + ["r"] * 14)
+
+
+def _oriented(p: dict, first: str) -> dict:
+    """A pair row as `first` minus the other agent."""
+    if p["a"] == first:
+        return p
+    neg = lambda ci: None if ci is None else (-ci[1], -ci[0])  # noqa: E731
+    d = p["dense"]
+    q = {"a": p["b"], "b": p["a"], "T": p["T"],
+         "dense": {**d, "difference_pct": -d["difference_pct"], "ci95_source_images": neg(d["ci95_source_images"]),
+                   "ci95_areas": neg(d["ci95_areas"])}, "fixed": None}
+    if p["fixed"]:
+        f = p["fixed"]
+        q["fixed"] = {**f, "difference_pct": -f["difference_pct"], "a_only": f["b_only"], "b_only": f["a_only"]}
+    return q
+
+
+def _pair_row(p: dict, with_a: bool) -> list[str]:
+    d, f = p["dense"], p["fixed"]
+    return (([p["a"]] if with_a else []) + [p["b"], str(p["T"]), _f(d["difference_pct"], 1),
+            _ci_pct(d["ci95_source_images"], True), _ci_pct(d["ci95_areas"], True)]
+            + ([_f(f["difference_pct"], 1)] + ([str(f["a_only"]), str(f["b_only"]), _p(f["p_value"])]
+                                                 if f.get("p_value") is not None else [DASH] * 3) if f
+               else [DASH] * 4))
+
+
+def dense_pairs_table(rep: dict, reference: str | None = None) -> list[str]:
+    """Every pair (A − B), or, with `reference`, the reference against every other agent."""
+    pairs = rep["pairs"]
+    if reference is not None:
+        rows = [_pair_row(_oriented(p, reference), False) for p in pairs if reference in (p["a"], p["b"])]
+        return _table(["Agent", "T", f"Dense: {reference} − agent (pp)", "95% CI (source images)", "95% CI (areas)",
+                       f"Fixed: {reference} − agent (pp)", f"only {reference}", "only agent", "McNemar p"],
+                      rows, ["l"] + ["r"] * 8)
+    rows = [_pair_row(p, True) for p in pairs]
+    return _table(["A", "B", "T", "Dense: A − B (pp)", "95% CI (source images)", "95% CI (areas)", "Fixed: A − B (pp)",
+                   "only A", "only B", "McNemar p"], rows, ["l", "l"] + ["r"] * 8)
+
+
+def dense_markdown(rep: dict) -> str:
+    cfg = rep["config"]
+    bs = cfg.get("bootstrap", {}).get("source_images", {})
+    k = cfg["pairs_per_difficulty"]
+    which = "every start/goal pair at each difficulty" if k is None else \
+        f"{k} start/goal pairs per difficulty per area (drawn with seed {cfg['pair_seed']})"
+    games = ", ".join(f"{n} at T = {T}" for T, n in cfg["games_per_run"].items())
+    lines = [f"# Dense evaluation: {cfg['dataset']} ({cfg['split']} split)", "",
+             f"Dataset hash `{str(cfg['dataset_hash'])[:16]}`: {cfg['areas']} areas from {cfg['source_images']} source "
+             f"images. Dense protocol: {which}, each played under the {len(cfg['symmetries'])} symmetries of the area "
+             f"(4 quarter turns, with and without a mirror; area, mask and cells transformed together); "
+             f"games per run: {games}; every agent plays the same games. Fixed: the dataset's fixed list "
+             f"({cfg['fixed_games_per_run']} games), the comparable-with-the-work table.", "",
+             f"Intervals on the dense games: cluster bootstrap ({bs.get('resamples', '?')} resamples, seed "
+             f"{bs.get('seed', '?')}, percentile) over the {cfg['source_images']} source images (areas cut from one "
+             "image share its content), and over areas for comparison; the same resamples for every agent, so "
+             "differences are paired. Step ratio: Chebyshev distance / moves over successful walking games, in (0, 1]. "
+             "McNemar: exact two-sided test of the discordant fixed-list games (a sampled agent: its first seed).", "",
+             "## Success and step ratio", ""] + dense_main_table(rep)
+    ref = cfg.get("reference")
+    if ref and any(ref in (p["a"], p["b"]) for p in rep["pairs"]):
+        lines += ["", f"## Paired differences in success against {ref}", ""] + dense_pairs_table(rep, ref)
+    if rep["pairs"]:
+        lines += ["", "## Every pair: paired difference in success", ""] + dense_pairs_table(rep)
+    per_d = [{"agent": r["agent"], "T": r["T"], "play": r["play"], "modes": r["modes"],
+              "summary": r["dense"]["summary"], "seeds": len(r["modes"]) if r["play"] == "stochastic" else 0}
+             for r in rep["results"]]
+    if per_d:
+        lines += ["", "## Dense success % per difficulty (Chebyshev distance)", ""] + difficulty_table(per_d)
     return "\n".join(lines) + "\n"
