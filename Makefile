@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: install browser serve test bench
+.PHONY: install browser postgres serve test bench
 
 install: $(VENV)/.installed
 
@@ -21,11 +21,19 @@ $(VENV)/.installed: pyproject.toml constraints.txt
 browser:
 	@bash scripts/install-browser.sh
 
+# Debian's PostgreSQL server binaries: the web tests run a second time against a throwaway cluster.
+postgres:
+	@bash scripts/install-postgres.sh
+
 serve: install
 	$(VENV)/bin/airloc serve --host $(HOST) --port $(PORT)
 
-test: install browser
+# The whole suite on SQLite, then the web tests again on PostgreSQL (skipped where it is absent).
+WEB_TESTS := tests/test_web_*.py tests/test_researcher*.py tests/test_study_sim.py
+
+test: install browser postgres
 	$(PY) -m pytest -q
+	AIRLOC_TEST_DATABASE=postgresql $(PY) -m pytest -q $(WEB_TESTS)
 
 bench: install
 	@for b in benchmarks/*.py; do echo "== $$b"; $(PY) $$b; done

@@ -45,6 +45,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except Exception as e:      # a database that cannot be written or opened: one line, not a traceback
+        from app.storage import storage_problem
+
+        problem = storage_problem(e) if type(e).__module__.startswith("sqlalchemy") else None
+        if problem is None:
+            raise
+        print(f"airloc: error: {problem.log_line}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

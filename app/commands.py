@@ -14,10 +14,23 @@ from model.paths import PROJECT_ROOT
 STUDIES_DIR = PROJECT_ROOT / "studies"
 
 
+def server_options(settings) -> dict:
+    """uvicorn's options that follow from the settings. Forwarded headers are believed only from
+    the proxies named in AIRLOC_TRUSTED_PROXIES (none by default): a client cannot choose the
+    address the login throttle sees. A stuck request cannot keep SIGTERM from stopping it."""
+    trusted = [x.strip() for x in settings.trusted_proxies.split(",") if x.strip()]
+    return {"proxy_headers": bool(trusted), "forwarded_allow_ips": trusted or None,
+            "timeout_graceful_shutdown": 10, "h11_max_incomplete_event_size": settings.max_header_bytes,
+            "server_header": False}
+
+
 def cmd_serve(a: argparse.Namespace) -> int:
+    import json
+    import os
+
     import uvicorn
 
-    from app.main import create_app
+    from app.main import create_app, prepare
     from app.settings import Settings
 
     overrides = {k: v for k, v in (("host", a.host), ("port", a.port), ("database_url", a.db)) if v is not None}
@@ -26,15 +39,29 @@ def cmd_serve(a: argparse.Namespace) -> int:
     settings = Settings(**overrides)
     if settings.agent_threads == 0 and a.agent_threads:
         settings = settings.model_copy(update={"agent_threads": a.agent_threads})
-    app = create_app(settings)
-    for s in app.state.studies.values():
+    if a.workers > 1:
+        # Each worker process builds its own app from the environment; the schema, the studies'
+        # rows and the researcher's password are set up once here, before they start.
+        studies = prepare(settings)
+        os.environ.update({"AIRLOC_DATABASE_URL": settings.database_url, "AIRLOC_HOST": settings.host,
+                           "AIRLOC_PORT": str(settings.port), "AIRLOC_AGENT_THREADS": str(settings.agent_threads),
+                           "AIRLOC_STUDIES": json.dumps([str(p) for p in settings.studies])})
+    else:
+        app = create_app(settings)
+        studies = app.state.studies
+    for s in studies.values():
         print(f"study {s.id!r} ({s.definition.title}) on dataset {s.dataset.name!r}: "
               f"{s.n_scored} scored games from {s.definition.split!r}, practice from {s.definition.practice_split!r}")
         print(f"  entry link: http://{settings.host}:{settings.port}/s/{s.id}"
               f"   (Prolific: ...?PROLIFIC_PID={{{{%PROLIFIC_PID%}}}}&STUDY_ID={{{{%STUDY_ID%}}}}&SESSION_ID={{{{%SESSION_ID%}}}})")
     print(f"  researcher area: http://{settings.host}:{settings.port}/researcher (user {settings.researcher_user!r})")
-    print(f"  database: {settings.database_url}")
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=a.log_level)
+    print(f"  database: {settings.database_url}" + (f"  ({a.workers} worker processes)" if a.workers > 1 else ""))
+    opts = server_options(settings)
+    if a.workers > 1:
+        uvicorn.run("app.main:app_from_environment", factory=True, workers=a.workers, host=settings.host,
+                    port=settings.port, log_level=a.log_level, **opts)
+    else:
+        uvicorn.run(app, host=settings.host, port=settings.port, log_level=a.log_level, **opts)
     return 0
 
 
@@ -88,7 +115,7 @@ def _sessions(url: str | None):
     """Sessions on an existing database (migrated to the current schema)."""
     from sqlalchemy.engine import make_url
 
-    from app.db import init_schema, make_engine, session_factory
+    from app.db import Database, init_schema
     from app.settings import Settings
 
     url = url or Settings().database_url
@@ -96,9 +123,9 @@ def _sessions(url: str | None):
     if u.get_backend_name() == "sqlite" and u.database not in (None, "", ":memory:") and not Path(u.database).is_file():
         raise FileNotFoundError(f"no database at {u.database} (give the server's database with --db, or set "
                                 f"AIRLOC_DATABASE_URL)")
-    engine = make_engine(url)
-    init_schema(engine)
-    return session_factory(engine), url
+    database = Database(url, pool_size=4)
+    init_schema(database.engine)
+    return database, url
 
 
 def _load(study: str, sessions, url: str):
@@ -266,6 +293,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, help="port (default 8000)")
     p.add_argument("--db", help="database URL (default sqlite:///var/airloc.sqlite)")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument("--workers", type=int, default=1,
+                   help="web worker processes (default 1; several need PostgreSQL or share one SQLite file)")
     p.add_argument("--agent-threads", type=int, default=1,
                    help="torch threads for the agents' worker (default 1: the web requests keep a core)")
     p.set_defaults(func=cmd_serve)

@@ -7,16 +7,18 @@ step by step in one transaction each; a newer one (written by newer code) is ref
 
 from __future__ import annotations
 
+import threading
+from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator
 
 from sqlalchemy import Connection, DateTime, Engine, create_engine, event, inspect, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 from sqlalchemy.types import TypeDecorator
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 4
 
 
 class SchemaError(RuntimeError):
@@ -44,13 +46,27 @@ class Base(DeclarativeBase):
     pass
 
 
-def make_engine(url: str) -> Engine:
+class Busy(RuntimeError):
+    """The database did not become free for a write in time: answered as 503 with Retry-After."""
+
+
+READ, WRITE = "read", "write"
+
+
+def make_engine(url: str, mode: str = WRITE, pool_size: int = 8, busy_timeout_s: float = 5.0,
+                synchronous: str = "FULL") -> Engine:
+    """An engine for one kind of transaction. On SQLite a read transaction is a plain (deferred)
+    BEGIN: in WAL mode it never takes the write lock and never waits for a writer. A write
+    transaction is BEGIN IMMEDIATE: it takes the write lock before its first read, so a
+    read-then-write step (a move, an assignment) cannot interleave with another process's.
+    Other backends use their own isolation (row locks where it matters; see assignment)."""
     u = make_url(url)
     if u.get_backend_name() != "sqlite":
-        return create_engine(url, pool_pre_ping=True)
-    if u.database and u.database != ":memory:":
+        return create_engine(url, pool_pre_ping=True, pool_size=pool_size, max_overflow=pool_size, pool_timeout=10)
+    if u.database and u.database != ":memory:" and not u.database.startswith("file:"):   # (file: URIs as given)
         Path(u.database).parent.mkdir(parents=True, exist_ok=True)
-    engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 15})
+    engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": busy_timeout_s},
+                           pool_size=pool_size, max_overflow=pool_size, pool_timeout=10)
 
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_conn, _record):
@@ -58,22 +74,102 @@ def make_engine(url: str) -> Engine:
         dbapi_conn.isolation_level = None
         cur = dbapi_conn.cursor()
         cur.execute("PRAGMA journal_mode=WAL")
-        cur.execute("PRAGMA synchronous=FULL")      # a committed move survives a power cut
+        cur.execute(f"PRAGMA synchronous={synchronous}")   # FULL: a committed move survives a power cut
         cur.execute("PRAGMA foreign_keys=ON")
-        cur.execute("PRAGMA busy_timeout=15000")
+        cur.execute(f"PRAGMA busy_timeout={int(busy_timeout_s * 1000)}")
         cur.close()
+
+    begin = "BEGIN IMMEDIATE" if mode == WRITE else "BEGIN"
 
     @event.listens_for(engine, "begin")
     def _on_begin(conn: Connection):
-        # Take the write lock at the start: read-then-write steps (a move, an assignment) then
-        # cannot interleave with another request's, even across server processes.
-        conn.exec_driver_sql("BEGIN IMMEDIATE")
+        conn.exec_driver_sql(begin)
 
     return engine
 
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(engine, expire_on_commit=False)
+
+
+class Database:
+    """Where every request gets its transaction: `read()` or `write()`, each opened, used and
+    ended within one call in one thread, so no lock or pooled connection is ever held across a
+    dependency -> handler hop or while a response is sent.
+
+    - `read()`: a consistent snapshot; flushing anything from it is an error (a write done in a
+      read transaction would be lost silently otherwise).
+    - `write()`: committed at the end of the block, rolled back on an exception. On SQLite the
+      threads of one process queue for the write lock here, on a Python lock (fair and without
+      polling), for at most `write_wait_s`; then `Busy` (503 Retry-After). Other processes on the
+      same file wait in SQLite's busy handler (`busy_timeout_s`), then `Busy` too.
+    """
+
+    def __init__(self, url: str, pool_size: int = 40, write_wait_s: float = 10.0, busy_timeout_s: float = 5.0,
+                 synchronous: str = "FULL"):
+        self.url = url
+        self.is_sqlite = make_url(url).get_backend_name() == "sqlite"
+        self.write_wait_s = write_wait_s
+        if self.is_sqlite:
+            self.write_engine = make_engine(url, WRITE, 4, busy_timeout_s, synchronous)
+            self.read_engine = make_engine(url, READ, pool_size, busy_timeout_s, synchronous)
+        else:
+            self.write_engine = self.read_engine = make_engine(url, WRITE, pool_size)
+        self._writer = session_factory(self.write_engine)
+        self._reader = session_factory(self.read_engine)
+        event.listen(self._reader, "before_flush", _no_flush)
+        self._lock = threading.Lock() if self.is_sqlite else None
+
+    @property
+    def engine(self) -> Engine:
+        return self.write_engine
+
+    def session(self) -> Session:
+        """A plain session on the write engine (command-line tools, tests, start-up)."""
+        return self._writer()
+
+    __call__ = session          # a Database can stand where a sessionmaker did
+
+    @contextmanager
+    def read(self) -> Iterator[Session]:
+        db = self._reader()
+        try:
+            yield db
+        finally:
+            db.close()      # ends the snapshot; loaded objects stay readable (detached, not expired)
+
+    @contextmanager
+    def write(self) -> Iterator[Session]:
+        if self._lock is not None and not self._lock.acquire(timeout=self.write_wait_s):
+            raise Busy(f"no write slot within {self.write_wait_s:g} s")
+        try:
+            db = self._writer()
+            try:
+                yield db
+                db.commit()
+            except BaseException:
+                db.rollback()
+                raise
+            finally:
+                db.close()
+        finally:
+            if self._lock is not None:
+                self._lock.release()
+
+    def check_writable(self) -> None:
+        """Fail now, at start-up, if the database cannot be written (rather than at the first move)."""
+        with self.write() as db:
+            db.execute(text("UPDATE schema_version SET version = version"))
+
+    def dispose(self) -> None:
+        self.write_engine.dispose()
+        if self.read_engine is not self.write_engine:
+            self.read_engine.dispose()
+
+
+def _no_flush(session: Session, _ctx, _instances) -> None:
+    if session.new or session.dirty or session.deleted:
+        raise RuntimeError("a change was made inside a read transaction; use Database.write()")
 
 
 Migration = Callable[[Connection], None]
@@ -88,8 +184,37 @@ def _v2_researcher_tools(conn: Connection) -> None:
     next(i for i in m.Play.__table__.indexes if i.name == "ux_plays_agent_game").create(conn)
 
 
+def _v3_resume_codes(conn: Connection) -> None:
+    """Version 3 (issue 13): a resume code per participant (another browser must give it), failed
+    logins in the database (one throttle for every worker)."""
+    from app import models as m
+
+    # (v2 creates its tables from today's models, so a column of v3 may be there already)
+    for table, column, sql_type in (("participants", "resume_code", "VARCHAR(16)"),):
+        if column not in {c["name"] for c in inspect(conn).get_columns(table)}:
+            conn.execute(text(f"ALTER TABLE {table} ADD COLUMN {column} {sql_type}"))
+    for name in m.NEW_IN_V3:
+        Base.metadata.tables[name].create(conn, checkfirst=True)
+
+
+def _v4_study_options(conn: Connection) -> None:
+    """Version 4 (issue 12): pilot runs (a flag per participant, a pilot link per study), the
+    page's device report, the comprehension check and the questionnaire's answers."""
+    from sqlalchemy.schema import CreateColumn
+
+    from app import models as m
+
+    # (v2 creates its tables from today's models, so these columns may be there already)
+    for table, columns in m.NEW_COLUMNS_IN_V4.items():
+        have = {c["name"] for c in inspect(conn).get_columns(table)}
+        for name in columns:
+            if name not in have:
+                ddl = CreateColumn(Base.metadata.tables[table].c[name]).compile(dialect=conn.dialect)
+                conn.execute(text(f"ALTER TABLE {table} ADD COLUMN {ddl}"))
+
+
 # MIGRATIONS[v] upgrades a version v-1 database to version v. Version 1 is the first layout.
-MIGRATIONS: dict[int, Migration] = {2: _v2_researcher_tools}
+MIGRATIONS: dict[int, Migration] = {2: _v2_researcher_tools, 3: _v3_resume_codes, 4: _v4_study_options}
 
 
 def _version(conn: Connection) -> int | None:

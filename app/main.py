@@ -9,16 +9,19 @@ from contextlib import asynccontextmanager
 from datetime import datetime, timezone
 from typing import Callable
 
+import anyio
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 from markupsafe import Markup, escape
+from sqlalchemy.exc import OperationalError
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from app.db import init_schema, make_engine, session_factory
+from app.db import Busy, Database, init_schema
+from app.deps import Services
 from app.errors import ApiError
 from app.middleware import BodyLimit, SecurityHeaders
 from app.researcher_deps import LoginRequired, PageError
@@ -26,7 +29,9 @@ from app.routes import agents, game, participant, researcher
 from app.services import agent_runner, researcher_auth, sweep
 from app.services.studies import LoadedStudy, open_study, register
 from app.settings import Settings
+from app.storage import StorageProblem, storage_problem
 from app.studies import load_study
+from model.env.grid import action_table
 from model.paths import PROJECT_ROOT
 
 log = logging.getLogger("airloc.web")
@@ -70,35 +75,66 @@ def load_studies(settings: Settings) -> dict[str, LoadedStudy]:
     return studies
 
 
-def create_app(settings: Settings | None = None, clock: Callable[[], datetime] = utcnow,
-               studies: dict[str, LoadedStudy] | None = None) -> FastAPI:
-    settings = settings or Settings()
-    studies = studies if studies is not None else load_studies(settings)
-    engine = make_engine(settings.database_url)
-    init_schema(engine)
-    sessions = session_factory(engine)
-    with sessions() as db:
-        for s in studies.values():
-            register(db, s, clock())
-            agent_runner.register_agents(db, s, clock())
-        sweep.run(db, studies, clock())
-        credentials = researcher_auth.bootstrap(db, settings, clock())
-        db.commit()
+def prepare(settings: Settings, clock: Callable[[], datetime] = utcnow) -> dict[str, LoadedStudy]:
+    """What must happen once before several worker processes start: the schema, each study's
+    row and agents, and the researcher's password (printed here if generated)."""
+    studies = load_studies(settings)
+    database = Database(settings.database_url, pool_size=2)
+    try:
+        init_schema(database.engine)
+        with database.write() as db:
+            for s in studies.values():
+                register(db, s, clock())
+                agent_runner.register_agents(db, s, clock())
+            credentials = researcher_auth.bootstrap(db, settings, clock())
+    finally:
+        database.dispose()
+    _announce(settings, credentials)
+    return studies
+
+
+def app_from_environment() -> FastAPI:
+    """One worker's app (`airloc serve --workers N`): settings from AIRLOC_* variables."""
+    return create_app(Settings())
+
+
+def _announce(settings: Settings, credentials) -> None:
     if credentials.generated_password:
         # Shown this once: only its hash is stored. Set AIRLOC_RESEARCHER_PASSWORD to choose one.
         print(f"researcher area: http://{settings.host}:{settings.port}/researcher  user {credentials.username!r}  "
               f"password {credentials.generated_password!r}  (generated now and shown only this once; only its "
               f"hash is stored)", flush=True)
-    runner = agent_runner.AgentRunner(sessions, clock, settings.agent_threads)
+
+
+def create_app(settings: Settings | None = None, clock: Callable[[], datetime] = utcnow,
+               studies: dict[str, LoadedStudy] | None = None) -> FastAPI:
+    settings = settings or Settings()
+    studies = studies if studies is not None else load_studies(settings)
+    database = Database(settings.database_url, pool_size=settings.threads, write_wait_s=settings.write_wait_s,
+                        synchronous=settings.sqlite_synchronous)
+    init_schema(database.engine)
+    database.check_writable()
+    with database.write() as db:
+        for s in studies.values():
+            register(db, s, clock())
+            agent_runner.register_agents(db, s, clock())
+        sweep.run(db, studies, clock())
+        credentials = researcher_auth.bootstrap(db, settings, clock())
+    _announce(settings, credentials)
+    runner = agent_runner.AgentRunner(database, clock, settings.agent_threads)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        # Threads for the plain handlers: as many as pooled read connections, so a handler never
+        # waits for a connection that another handler waiting for a thread holds.
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.threads
+
         async def sweeper():
             # Time out games left running and release abandoned slots even when nobody calls.
             while True:
                 await asyncio.sleep(SWEEP_EVERY_S)
                 try:
-                    await run_in_threadpool(sweep.run_committed, sessions, studies, clock)
+                    await run_in_threadpool(sweep.run_committed, database, studies, clock)
                 except Exception:   # a failed sweep must not stop the server; the next one retries
                     log.exception("sweep failed")
 
@@ -112,17 +148,19 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
         yield
         task.cancel()
         await run_in_threadpool(runner.stop)
-        engine.dispose()
+        database.dispose()
 
     app = FastAPI(title="AiRLoc study", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
-    app.state.settings, app.state.studies, app.state.clock = settings, studies, clock
-    app.state.engine, app.state.sessions = engine, sessions
-    app.state.runner, app.state.researcher_credentials = runner, credentials
-    app.state.failed_logins = researcher_auth.FailedLogins()
     templates = Jinja2Templates(directory=str(TEMPLATES))
     templates.env.filters["paragraphs"] = paragraphs
     templates.env.globals["asset_version"] = asset_version()
-    app.state.templates = templates
+    templates.env.globals["actions"] = action_table()     # the browser's moves and keys, from the rules
+    app.state.services = Services(settings=settings, studies=studies, clock=clock, db=database, templates=templates,
+                                  runner=runner, credentials=credentials, throttle=researcher_auth.LoginThrottle())
+    # The same, by name, for scripts and tests that look at a running app.
+    app.state.settings, app.state.studies, app.state.clock = settings, studies, clock
+    app.state.db = app.state.sessions = database
+    app.state.engine, app.state.runner, app.state.templates = database.engine, runner, templates
 
     app.include_router(participant.router)
     app.include_router(game.router)
@@ -131,10 +169,14 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
     app.mount("/static", StaticFiles(directory=str(STATIC)), name="static")
     _errors(app)
     app.add_middleware(SecurityHeaders)
-    # Checkpoint uploads (a logged-in researcher's browser only) may be larger than study requests.
+    # Checkpoint uploads (a logged-in researcher's browser only) may be larger than study requests:
+    # the larger limit applies only once the cookie names a live researcher session.
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes,
                        larger={"pattern": agents.UPLOAD_PATH, "limit": settings.upload_max_bytes,
-                               "cookie": researcher_auth.COOKIE})
+                               "cookie": researcher_auth.COOKIE,
+                               "verify": lambda secret: researcher_auth.live_session(database, settings, secret,
+                                                                                     clock())},
+                       max_header_bytes=settings.max_header_bytes, max_query_bytes=settings.max_query_bytes)
     return app
 
 
@@ -147,6 +189,32 @@ def _errors(app: FastAPI) -> None:
     async def api_error(request: Request, e: ApiError):
         return JSONResponse(e.body(), status_code=e.status)
 
+    def unavailable(request: Request, code: str, detail: str, retry_after: int):
+        headers = {"retry-after": str(retry_after)}
+        if _is_api(request):
+            return JSONResponse({"error": code, "detail": detail}, status_code=503, headers=headers)
+        return HTMLResponse(request.app.state.services.templates.get_template("message.html").render(
+            request=request, title="Please try again in a moment", study=None,
+            text="The server is very busy or cannot store data right now. Nothing you did was lost; "
+                 "please reload this page in a few seconds."), status_code=503, headers=headers)
+
+    @app.exception_handler(Busy)
+    async def busy(request: Request, e: Busy):
+        log.warning("database busy: %s (%s %s)", e, request.method, request.url.path)
+        return unavailable(request, "busy", f"the server is busy ({e}); try again in a moment", 2)
+
+    @app.exception_handler(StorageProblem)
+    async def storage(request: Request, e: StorageProblem):
+        return unavailable(request, e.code, e.detail, e.retry_after)
+
+    @app.exception_handler(OperationalError)
+    async def operational(request: Request, e: OperationalError):
+        problem = storage_problem(e)
+        if problem is None:
+            raise e
+        log.error("database problem on %s %s: %s", request.method, request.url.path, problem.log_line)
+        return unavailable(request, problem.code, problem.detail, problem.retry_after)
+
     @app.exception_handler(LoginRequired)
     async def login_required(request: Request, e: LoginRequired):
         from urllib.parse import quote
@@ -155,7 +223,7 @@ def _errors(app: FastAPI) -> None:
 
     @app.exception_handler(PageError)
     async def page_error(request: Request, e: PageError):
-        return request.app.state.templates.TemplateResponse(
+        return request.app.state.services.templates.TemplateResponse(
             request, "researcher/message.html", {"title": e.title, "text": e.text, "rsession": None,
                                                  "studies": list(request.app.state.studies.values())},
             status_code=e.status)
@@ -179,10 +247,15 @@ def _errors(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, e: StarletteHTTPException):
+        if _is_api(request) and e.status_code == 400:
+            # FastAPI's answer to a body it cannot decode at all (e.g. JSON nested too deeply to
+            # parse): the documented answer to a malformed body is 422 invalid_request
+            return JSONResponse({"error": "invalid_request", "detail": f"the body could not be read as JSON "
+                                 f"({e.detail}; nested too deeply?)"}, status_code=422)
         if _is_api(request):
             code = {404: "not_found", 405: "method_not_allowed"}.get(e.status_code, "http_error")
             return JSONResponse({"error": code, "detail": str(e.detail)}, status_code=e.status_code)
-        return HTMLResponse(request.app.state.templates.get_template("message.html").render(
+        return HTMLResponse(request.app.state.services.templates.get_template("message.html").render(
             request=request, title="Page not found" if e.status_code == 404 else "Something went wrong",
             text="There is nothing at this address. Please check the link you were given."
             if e.status_code == 404 else str(e.detail), study=None), status_code=e.status_code)

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import re
+from http.cookies import CookieError, SimpleCookie
 
+from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 SECURITY_HEADERS = [
@@ -19,32 +21,50 @@ SECURITY_HEADERS = [
 
 
 class BodyLimit:
-    """Refuse a request body over `limit` bytes with 413, before any handler reads it.
+    """Refuse oversized requests before any handler sees them: a body over `limit` bytes (413),
+    headers over `max_header_bytes` in all (431), a query string over `max_query_bytes` (414).
 
     The body is read here (bounded) and handed on whole, so a chunked upload that grows past
     the limit is refused too, not only one that declares its length. `larger` gives one route
-    (a path pattern with {params}) a larger limit, for requests that carry the named cookie."""
+    (a path pattern with {params}) a larger limit, only for a request whose named cookie
+    `verify(secret)` accepts (a live researcher session; checked in a thread, off the loop), so
+    a forged cookie does not open the larger limit."""
 
-    def __init__(self, app: ASGIApp, limit: int, larger: dict | None = None):
+    def __init__(self, app: ASGIApp, limit: int, larger: dict | None = None, max_header_bytes: int = 16_384,
+                 max_query_bytes: int = 4096):
         self.app, self.limit = app, limit
+        self.max_header_bytes, self.max_query_bytes = max_header_bytes, max_query_bytes
         self.larger = None
         if larger:
             pattern = re.sub(r"\\\{[a-z_]+\\\}", "[^/]+", re.escape(larger["pattern"]))
-            self.larger = (re.compile(f"^{pattern}$"), int(larger["limit"]), larger["cookie"].encode() + b"=")
+            self.larger = (re.compile(f"^{pattern}$"), int(larger["limit"]), larger["cookie"], larger.get("verify"))
 
-    def _limit(self, scope: Scope) -> int:
+    async def _limit(self, scope: Scope) -> int:
         if self.larger is not None and self.larger[0].match(scope.get("path", "")):
-            if self.larger[2] in dict(scope["headers"]).get(b"cookie", b""):
-                return self.larger[1]
+            jar = SimpleCookie()
+            try:
+                jar.load(dict(scope["headers"]).get(b"cookie", b"").decode("latin-1"))
+            except CookieError:
+                return self.limit
+            morsel = jar.get(self.larger[2])
+            if morsel is not None and morsel.value:
+                verify = self.larger[3]
+                if verify is None or await run_in_threadpool(verify, morsel.value):
+                    return self.larger[1]
         return self.limit
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        limit = self._limit(scope)
+        if len(scope.get("query_string", b"")) > self.max_query_bytes:
+            return await self._refuse(send, 414, "too_long", f"query string over {self.max_query_bytes} bytes")
+        if sum(len(k) + len(v) for k, v in scope["headers"]) > self.max_header_bytes:
+            return await self._refuse(send, 431, "headers_too_large",
+                                      f"request headers over {self.max_header_bytes} bytes")
+        limit = await self._limit(scope)
         declared = dict(scope["headers"]).get(b"content-length")
         if declared is not None and (not declared.isdigit() or int(declared) > limit):
-            return await self._refuse(send, limit)
+            return await self._refuse(send, 413, "too_large", f"request body over {limit} bytes")
         chunks, size = [], 0
         while True:
             msg = await receive()
@@ -53,7 +73,7 @@ class BodyLimit:
             chunks.append(msg.get("body", b""))
             size += len(chunks[-1])
             if size > limit:
-                return await self._refuse(send, limit)
+                return await self._refuse(send, 413, "too_large", f"request body over {limit} bytes")
             if not msg.get("more_body", False):
                 break
         body, sent = b"".join(chunks), False
@@ -67,9 +87,9 @@ class BodyLimit:
 
         await self.app(scope, replay, send)
 
-    async def _refuse(self, send: Send, limit: int) -> None:
-        body = json.dumps({"error": "too_large", "detail": f"request body over {limit} bytes"}).encode()
-        await send({"type": "http.response.start", "status": 413,
+    async def _refuse(self, send: Send, status: int, code: str, detail: str) -> None:
+        body = json.dumps({"error": code, "detail": detail}).encode()
+        await send({"type": "http.response.start", "status": status,
                     "headers": [(b"content-type", b"application/json"),
                                 (b"content-length", str(len(body)).encode()), *SECURITY_HEADERS]})
         await send({"type": "http.response.body", "body": body})

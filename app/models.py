@@ -1,7 +1,8 @@
 """Database tables (SQLAlchemy 2). Human and agent play share `plays` and `moves`.
 
     studies        one row per study definition served (its definition as JSON, open or closed)
-    participants   one per person per study: external id, state, last seen, completion code
+    participants   one per person per study: external id, state, last seen, completion code;
+                   pilot flag, device report, comprehension check, questionnaire answers (v4)
     refusals       a declined consent: the study and the time, nothing about the person
     games          a game (model.records.GameSpec): dataset hash, area, start, goal, T; key = GameSpec.key
     plays          one actor playing one game: actor / actor_kind (human | agent), practice flag,
@@ -48,6 +49,8 @@ class Study(Base):
     is_open: Mapped[bool] = mapped_column(Boolean, default=True)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime)
     updated_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    # the secret of the study's pilot link (/s/<id>?pilot=<token>), shown to the researcher (v4)
+    pilot_token: Mapped[str | None] = mapped_column(String(64))
 
 
 class Participant(Base):
@@ -69,6 +72,16 @@ class Participant(Base):
     scored_started_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     user_agent: Mapped[str | None] = mapped_column(String(400))
+    # what another browser must give to continue this participant's session (v3)
+    resume_code: Mapped[str | None] = mapped_column(String(16))
+    # v4 (issue 12): a researcher's pilot run (left out of every result unless asked for)
+    pilot: Mapped[bool] = mapped_column(Boolean, default=False, server_default=text("false"))
+    # the latest device report of the page (viewport, screen, pixel ratio, pointer...) and the
+    # server's verdict against the study's device rules ({"ok": bool, "problems": [...]})
+    device: Mapped[dict | None] = mapped_column(JSON)
+    comprehension_at: Mapped[datetime | None] = mapped_column(UTCDateTime)     # comprehension check passed
+    questionnaire: Mapped[dict | None] = mapped_column(JSON)                   # question id -> answer
+    questionnaire_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
 
     plays: Mapped[list["Play"]] = relationship(back_populates="participant", order_by="Play.id")
 
@@ -120,7 +133,7 @@ class Play(Base):
     started_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     deadline_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
     ended_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
-    outcome: Mapped[str | None] = mapped_column(String(16))        # success | out_of_moves | timeout
+    outcome: Mapped[str | None] = mapped_column(String(16))        # success | out_of_moves | timeout | abandoned
     n_moves: Mapped[int] = mapped_column(Integer, default=0)
     final_row: Mapped[int | None] = mapped_column(Integer)
     final_col: Mapped[int | None] = mapped_column(Integer)
@@ -137,7 +150,7 @@ class Move(Base):
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     play_id: Mapped[int] = mapped_column(ForeignKey("plays.id"))
-    step: Mapped[int] = mapped_column(Integer)                      # 1-based move index in the game
+    step: Mapped[int] = mapped_column(Integer)                      # 0-based move index in the game
     action: Mapped[int] = mapped_column(Integer)                    # 0 = up, then clockwise
     from_row: Mapped[int] = mapped_column(Integer)
     from_col: Mapped[int] = mapped_column(Integer)
@@ -211,4 +224,22 @@ class ResearcherSession(Base):
     expires_at: Mapped[datetime] = mapped_column(UTCDateTime)
 
 
+class LoginAttempt(Base):
+    """Researcher logins (v3): recent failures, and the last success per account (its client is
+    exempt from the account-wide limit). In the database, so every worker's throttle sees them."""
+
+    __tablename__ = "login_attempts"
+    __table_args__ = (Index("ix_login_attempts_at", "at"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    username: Mapped[str] = mapped_column(String(64))
+    client: Mapped[str] = mapped_column(String(64))
+    ok: Mapped[bool] = mapped_column(Boolean, default=False)
+    at: Mapped[datetime] = mapped_column(UTCDateTime)
+
+
 NEW_IN_V2 = ("agents", "researcher_credentials", "researcher_sessions")
+NEW_IN_V3 = ("login_attempts",)
+# v4 (issue 12): columns added to existing tables
+NEW_COLUMNS_IN_V4 = {"participants": ("pilot", "device", "comprehension_at", "questionnaire", "questionnaire_at"),
+                     "studies": ("pilot_token",)}

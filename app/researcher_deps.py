@@ -6,13 +6,12 @@ Pages without a session redirect to the login page; the researcher API and image
 
 from __future__ import annotations
 
-from datetime import datetime
+from typing import Annotated
 
 from fastapi import Depends, Request
-from sqlalchemy.orm import Session
 
 from app import models as m
-from app.deps import get_db, now
+from app.deps import AppState, Now
 from app.errors import ApiError
 from app.services import researcher_auth as auth
 from app.services.studies import LoadedStudy
@@ -36,9 +35,14 @@ def _is_api(request: Request) -> bool:
     return request.url.path.startswith(("/researcher/api/", "/researcher/img/"))
 
 
-def researcher(request: Request, db: Session = Depends(get_db), t: datetime = Depends(now)) -> m.ResearcherSession:
-    s = auth.session_for(db, request.app.state.settings, request.cookies.get(auth.COOKIE), t)
-    db.commit()                 # the last-seen time (or the expired session's removal)
+def researcher(request: Request, app: AppState, t: Now) -> m.ResearcherSession:
+    """The logged-in session (a short write of its own: the last-seen time, or the expired
+    session's removal; committed here, in this one thread call)."""
+    secret = request.cookies.get(auth.COOKIE)
+    s = None
+    if secret:                  # no cookie: no database work at all
+        with app.db.write() as db:
+            s = auth.session_for(db, app.settings, secret, t)
     if s is None:
         if _is_api(request):
             raise ApiError(401, "login_required", "log in to the researcher area first (/researcher/login)")
@@ -63,10 +67,15 @@ async def checked_form(request: Request, s: m.ResearcherSession):
     return form
 
 
-def rstudy(study_id: str, request: Request) -> LoadedStudy:
-    s = request.app.state.studies.get(study_id)
+async def rstudy(study_id: str, request: Request) -> LoadedStudy:
+    s = request.app.state.services.studies.get(study_id)
     if s is None:
         if _is_api(request):
             raise ApiError(404, "not_found", f"no study {study_id!r} is served here")
         raise PageError(404, "No such study", f"There is no study {study_id!r} on this server.")
     return s
+
+
+Researcher = Annotated[m.ResearcherSession, Depends(researcher)]
+CsrfResearcher = Annotated[m.ResearcherSession, Depends(csrf_header)]
+RStudy = Annotated[LoadedStudy, Depends(rstudy)]

@@ -3,9 +3,9 @@ not declared here, so a game view cannot carry more than these fields to the bro
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, StringConstraints, field_validator
 
 from model.env.grid import ACTION_NAMES, N_ACTIONS
 
@@ -32,11 +32,16 @@ class MoveIn(_In):
         return v
 
 
+DetailValue = Annotated[str, StringConstraints(max_length=200)] | StrictInt | Annotated[
+    float, Field(allow_inf_nan=False)] | bool | None
+
+
 class EventIn(_In):
     kind: Literal[EVENT_KINDS]  # type: ignore[valid-type]
-    client_ms: StrictFloat | StrictInt | None = Field(None, ge=0)
+    # performance.now() in the page: finite, and at most a few days
+    client_ms: StrictFloat | StrictInt | None = Field(None, ge=0, le=1e9, allow_inf_nan=False)
     game: str | None = Field(None, max_length=64, description="the game's token, when on a game")
-    detail: dict[str, str | int | float | bool | None] | None = Field(None, max_length=16)
+    detail: dict[Annotated[str, StringConstraints(max_length=40)], DetailValue] | None = Field(None, max_length=16)
 
 
 class GridOut(BaseModel):

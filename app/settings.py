@@ -28,6 +28,21 @@ class Settings(BaseSettings):
     max_body_bytes: int = 16_384
     # Set when served over HTTPS, so the participant cookie is never sent in clear.
     cookie_secure: bool = False
+    # Request headers (all together) and query strings above these sizes are refused (431 / 414).
+    max_header_bytes: int = Field(16_384, ge=1024)
+    max_query_bytes: int = Field(4096, ge=256)
+    # Proxies whose X-Forwarded-For / X-Forwarded-Proto are believed (comma-separated addresses,
+    # e.g. "127.0.0.1" behind a local nginx). Empty: none; the client address is the TCP peer,
+    # so a header cannot change who the login throttle sees.
+    trusted_proxies: str = ""
+
+    # Threads for request handlers, and as many pooled database connections for reads.
+    threads: int = Field(40, ge=2, le=512)
+    # A write waits at most this long for the database (then 503 with Retry-After).
+    write_wait_s: float = Field(10.0, gt=0, le=120)
+    # SQLite's synchronous setting: FULL (a committed move survives a power cut) or NORMAL
+    # (survives a crash or kill -9 of the server, not a power cut; faster commits).
+    sqlite_synchronous: str = Field("FULL", pattern="^(FULL|NORMAL)$")
 
     # The researcher area (/researcher). With no password set here (AIRLOC_RESEARCHER_PASSWORD),
     # one is generated at the first start, printed once, and only its hash is stored.

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -32,6 +32,9 @@ class GamesSection(_Section):
         default_factory=lambda: {1: 3, 2: 3, 3: 3, 4: 3})
     max_moves: int = Field(10, ge=1, le=100)            # T
     time_limit_s: float = Field(60.0, gt=0, le=3600)
+    # false: practice games are deleted (moves, images, the game) once practice is over (the
+    # scored games begin, the participant withdraws or times out); only their number is kept
+    store_practice: bool = True
 
     @field_validator("per_difficulty")
     @classmethod
@@ -64,12 +67,83 @@ class CompletionSection(_Section):
     # Where to send participants at the end; "{code}" is replaced by their completion code.
     redirect_url: str = ""
 
+    # true: the end page shows the code, then goes to redirect_url by itself after redirect_delay_s
+    auto_redirect: bool = False
+    redirect_delay_s: int = Field(5, ge=0, le=120)
+
     @field_validator("redirect_url")
     @classmethod
     def _http(cls, v: str) -> str:
         if v and not v.startswith(("https://", "http://")):
             raise ValueError(f"must start with https:// or http://, got {v!r}")
         return v
+
+    @model_validator(mode="after")
+    def _somewhere_to_go(self) -> "CompletionSection":
+        if self.auto_redirect and not self.redirect_url:
+            raise ValueError("auto_redirect needs a redirect_url to go to")
+        return self
+
+
+class DeviceSection(_Section):
+    """What the participant's screen must offer, checked on the instructions page (0 / true: no rule)."""
+
+    min_width: int = Field(0, ge=0, le=10000)     # CSS px of the browser window (viewport)
+    min_height: int = Field(0, ge=0, le=10000)
+    touch: bool = True                            # false: devices with a touch screen only (no mouse) are turned away
+    # the page reports its viewport, screen, pixel ratio and pointer once (an event `device`)
+    record: bool = True
+
+    @property
+    def has_rules(self) -> bool:
+        return bool(self.min_width or self.min_height or not self.touch)
+
+
+Ask = Literal["off", "optional", "required"]
+
+
+class QuestionnaireSection(_Section):
+    """Questions after the last game: each "off" (not asked, the default), "optional" or "required"."""
+
+    age: Ask = "off"            # age band
+    gender: Ask = "off"
+    maps: Ask = "off"           # experience with maps
+    aerial: Ask = "off"         # ... with aerial or satellite images
+    games: Ask = "off"          # ... with video or computer games
+    comments: Ask = "off"       # free text
+    intro: str = Field("A few questions about you. Your answers are stored with your games, without your name.",
+                       max_length=2000)
+
+    @property
+    def enabled(self) -> bool:
+        return any(getattr(self, q) != "off" for q in QUESTION_IDS)
+
+
+QUESTION_IDS = ("age", "gender", "maps", "aerial", "games", "comments")
+
+
+class ComprehensionQuestion(_Section):
+    question: str = Field(min_length=1, max_length=500)
+    choices: list[Annotated[str, Field(min_length=1, max_length=200)]] = Field(min_length=2, max_length=8)
+    answer: str = Field(min_length=1, max_length=200)
+
+    @model_validator(mode="after")
+    def _answer_is_a_choice(self) -> "ComprehensionQuestion":
+        if len(set(self.choices)) != len(self.choices):
+            raise ValueError("choices must differ from each other")
+        if self.answer not in self.choices:
+            raise ValueError(f"answer {self.answer!r} is not one of the choices")
+        return self
+
+
+class ComprehensionSection(_Section):
+    """Questions after the instructions; a wrong answer leads back to the instructions. None: no check."""
+
+    questions: list[ComprehensionQuestion] = Field(default_factory=list, max_length=5)
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.questions)
 
 
 class AgentsSection(_Section):
@@ -107,6 +181,9 @@ class StudyDefinition(_Section):
     assignment: AssignmentSection = Field(default_factory=AssignmentSection)
     text: TextSection
     completion: CompletionSection = Field(default_factory=CompletionSection)
+    device: DeviceSection = Field(default_factory=DeviceSection)
+    questionnaire: QuestionnaireSection = Field(default_factory=QuestionnaireSection)
+    comprehension: ComprehensionSection = Field(default_factory=ComprehensionSection)
     agents: AgentsSection = Field(default_factory=AgentsSection)
     source: str = Field("", exclude=True)      # the file it came from (for messages)
 

@@ -18,6 +18,7 @@ from app.screenshot import CHROMIUM  # noqa: E402
 from app.testing import (TEST_PASSWORD, agent_checkpoint, agents_toml, build_test_dataset,  # noqa: E402
                          running_server, shot, start_and_goal, study_toml, wait_for_agents)
 from model.env.grid import chebyshev, move  # noqa: E402
+from pgtest import db_url  # noqa: E402
 
 
 pytestmark = [
@@ -55,7 +56,7 @@ def server(tmp_path_factory):
     f = tmp / "study.toml"
     f.write_text(study_toml(ds.path, per_difficulty={1: 1, 2: 1, 3: 1, 4: 1})
                  + agents_toml(["privileged-random", f"airloc:{ck}", f"privileged-airloc:{ck}"], run_on_start=True))
-    app = create_app(Settings(database_url=f"sqlite:///{tmp}/db.sqlite", studies=[f], researcher_password=TEST_PASSWORD))
+    app = create_app(Settings(database_url=db_url(tmp), studies=[f], researcher_password=TEST_PASSWORD))
     for who, styles in (("alice", "sfss"), ("bob", "ffsf"), ("carol", "ssfs")):
         play_all(app, who, styles)
     with running_server(app) as url:       # its start queues the agents (run_on_start)

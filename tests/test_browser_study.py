@@ -16,6 +16,7 @@ from app.settings import Settings
 from app.screenshot import CHROMIUM
 from app.testing import build_test_dataset, running_server, shot, study_toml
 from model.env.grid import move
+from pgtest import db_url
 
 KEYS = {"w": 0, "e": 1, "d": 2, "c": 3, "x": 4, "z": 5, "a": 6, "q": 7}
 
@@ -32,7 +33,7 @@ def server(tmp_path_factory):
     ds = build_test_dataset(tmp / "data")
     f = tmp / "study.toml"
     f.write_text(study_toml(ds.path, per_difficulty={2: 1, 4: 1}))
-    app = create_app(Settings(database_url=f"sqlite:///{tmp}/db.sqlite", studies=[f]))
+    app = create_app(Settings(database_url=db_url(tmp), studies=[f]))
     with running_server(app) as url:
         yield url, app
 

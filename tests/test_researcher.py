@@ -26,6 +26,7 @@ from app.settings import Settings  # noqa: E402
 from app.testing import (TEST_PASSWORD, FakeClock, agents_toml, build_test_dataset,  # noqa: E402
                          csrf_of, researcher_client, start_and_goal, study_toml)
 from model.env.grid import chebyshev, move  # noqa: E402
+from pgtest import db_url  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +37,7 @@ def dataset(tmp_path_factory):
 def make_app(tmp_path: Path, dataset, clock=None, password: str | None = TEST_PASSWORD, extra: str = "", **settings):
     f = tmp_path / "study.toml"
     f.write_text(study_toml(dataset.path) + extra)
-    s = Settings(database_url=f"sqlite:///{tmp_path}/db.sqlite", studies=[f], researcher_password=password, **settings)
+    s = Settings(database_url=db_url(tmp_path), studies=[f], researcher_password=password, **settings)
     return create_app(s, clock=clock or FakeClock())
 
 
@@ -120,7 +121,7 @@ def test_generated_password_is_printed_once_and_only_its_hash_stored(dataset, tm
     db_bytes = b"".join(p.read_bytes() for p in tmp_path.glob("db.sqlite*"))
     assert password.encode() not in db_bytes and c.cookies.get(auth.COOKIE).encode() not in db_bytes
     # `airloc study password` sets a new one and ends the sessions
-    assert cli(["study", "password", "--db", f"sqlite:///{tmp_path}/db.sqlite"]) == 0
+    assert cli(["study", "password", "--db", app.state.settings.database_url]) == 0
     new = re.search(r"new password '([^']+)'", capsys.readouterr().out).group(1)
     assert c.get("/researcher", follow_redirects=False).status_code == 303
     assert login(c, password).status_code == 401 and login(c, new).status_code == 303
@@ -130,7 +131,7 @@ def test_password_from_the_environment(dataset, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("AIRLOC_RESEARCHER_PASSWORD", "from the environment")
     f = tmp_path / "study.toml"
     f.write_text(study_toml(dataset.path))
-    app = create_app(Settings(database_url=f"sqlite:///{tmp_path}/db.sqlite", studies=[f]))
+    app = create_app(Settings(database_url=db_url(tmp_path), studies=[f]))
     assert "password" not in capsys.readouterr().out
     c = TestClient(app, base_url="http://testserver")
     assert login(c, "from the environment").status_code == 303
@@ -309,7 +310,7 @@ def test_a_failed_delete_changes_nothing(dataset, tmp_path, monkeypatch):
 
 def test_open_and_close_from_the_command_line(dataset, tmp_path, capsys):
     app = make_app(tmp_path, dataset)
-    db = f"sqlite:///{tmp_path}/db.sqlite"
+    db = db_url(tmp_path)
     assert cli(["study", "close", "t", "--db", db]) == 0
     assert "closed to new participants" in capsys.readouterr().out
     r = TestClient(app, base_url="http://testserver").get("/s/t")

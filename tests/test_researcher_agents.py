@@ -33,6 +33,7 @@ from model.agents.base import Agent  # noqa: E402
 from model.agents.play import context_for, observe, play  # noqa: E402
 from model.env.grid import GameState, chebyshev, move  # noqa: E402
 from model.nets.embedder import EmbedderConfig, PairEmbedder  # noqa: E402
+from pgtest import db_url  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +49,7 @@ def ck(tmp_path_factory):
 def make_app(tmp_path: Path, dataset, specs: list[str], **settings):
     f = tmp_path / "study.toml"
     f.write_text(study_toml(dataset.path) + agents_toml(specs))
-    return create_app(Settings(database_url=f"sqlite:///{tmp_path}/db.sqlite", studies=[f],
+    return create_app(Settings(database_url=db_url(tmp_path), studies=[f],
                                researcher_password=TEST_PASSWORD, uploads_dir=tmp_path / "uploads", **settings))
 
 
@@ -298,6 +299,6 @@ def test_migration_adds_the_researcher_tables_to_a_version_1_database(tmp_path):
     assert "agents" not in inspect(engine).get_table_names()
     assert init_schema(engine) == 1
     with engine.connect() as conn:
-        assert conn.execute(text("SELECT version FROM schema_version")).scalar_one() == SCHEMA_VERSION == 2
+        assert conn.execute(text("SELECT version FROM schema_version")).scalar_one() == SCHEMA_VERSION
     assert set(m.NEW_IN_V2) <= set(inspect(engine).get_table_names())
     assert "ux_plays_agent_game" in {i["name"] for i in inspect(engine).get_indexes("plays")}

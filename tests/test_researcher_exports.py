@@ -16,6 +16,7 @@ from app.main import create_app  # noqa: E402
 from app.services import exports as ex  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.testing import TEST_PASSWORD, agents_toml, build_test_dataset, researcher_client, study_toml  # noqa: E402
+from pgtest import db_url  # noqa: E402
 
 
 @pytest.mark.parametrize("raw, shown", [
@@ -44,7 +45,7 @@ def test_hostile_ids_and_headers_arrive_inert(tmp_path):
     ds = build_test_dataset(tmp_path / "data")
     f = tmp_path / "study.toml"
     f.write_text(study_toml(ds.path) + agents_toml(["privileged-random"]))
-    app = create_app(Settings(database_url=f"sqlite:///{tmp_path}/db.sqlite", studies=[f],
+    app = create_app(Settings(database_url=db_url(tmp_path), studies=[f],
                               researcher_password=TEST_PASSWORD))
     hostile = {"+1-555": "=HYPERLINK(\"http://evil\",\"x\")", "@SUM": "-2+3 cmd", "-x": "\tTAB"}
     for pid, agent in hostile.items():

@@ -34,6 +34,7 @@ from model.agents.airloc import AirLocAgent  # noqa: E402
 from model.agents.baselines import Privileged, PrivilegedRandom  # noqa: E402
 from model.agents.play import context_for, play  # noqa: E402
 from model.env.grid import GameState, chebyshev, move  # noqa: E402
+from pgtest import db_url as test_db_url  # noqa: E402
 
 Z95 = 1.959963984540054
 
@@ -91,7 +92,7 @@ def sim(tmp_path_factory):
     f = tmp / "study.toml"
     f.write_text(study_toml(ds.path, per_difficulty={1: 1, 2: 1, 3: 1, 4: 1}) + agents_toml(specs))
     clock = FakeClock()
-    db_url = f"sqlite:///{tmp}/study.sqlite"
+    db_url = test_db_url(tmp, "study.sqlite")
     app = create_app(Settings(database_url=db_url, studies=[f], researcher_password=TEST_PASSWORD), clock=clock)
     grid = app.state.studies["t"].grid
     rng = np.random.default_rng(7)
@@ -233,7 +234,7 @@ def test_exports_match_the_script_and_the_agents(sim):
         assert (int(g["final_row"]), int(g["final_col"])) == s.final
         assert float(g["time_used_s"]) == pytest.approx(s.seconds, abs=1e-6)
         if s.outcome == "success":
-            assert float(g["step_ratio"]) == pytest.approx(len(s.actions) / s.difficulty)
+            assert float(g["step_ratio"]) == pytest.approx(s.difficulty / len(s.actions))
         else:
             assert g["step_ratio"] == ""
     human_moves = [mv for mv in moves if mv["actor_kind"] == "human"]
@@ -292,7 +293,7 @@ def check_report(rep: dict, sim) -> None:
     assert s["success_ci95"] == pytest.approx(wilson(k, n), abs=1e-9)
     ok = [x for x in script if x.outcome == "success"]
     bad = [x for x in script if x.outcome != "success"]
-    assert s["step_ratio"] == pytest.approx(np.mean([len(x.actions) / x.difficulty for x in ok]))
+    assert s["step_ratio"] == pytest.approx(np.mean([x.difficulty / len(x.actions) for x in ok]))
     assert s["steps"] == pytest.approx(np.mean([len(x.actions) for x in script]))
     assert s["residual_distance"] == pytest.approx(np.mean([chebyshev(x.final, x.goal) for x in bad]))
     assert s["ms_per_action"] == pytest.approx(np.mean([r for x in script for r in x.reactions]))

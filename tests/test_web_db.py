@@ -46,11 +46,13 @@ def test_migrations_run_in_order_and_are_recorded(tmp_path):
         ran.append(3)
         conn.execute(text("UPDATE plays SET note = 'x'"))
 
-    assert init_schema(engine, {2: v2, 3: v3}, target=3) == 1
-    assert ran == [2, 3] and version(engine) == 3
+    newer = SCHEMA_VERSION + 1
+    steps = {v: (lambda conn, v=v: ran.append(v)) for v in range(4, newer + 1)}
+    assert init_schema(engine, {2: v2, 3: v3, **steps}, target=newer) == 1
+    assert ran == list(range(2, newer + 1)) and version(engine) == newer
     assert "note" in {c["name"] for c in inspect(engine).get_columns("plays")}
     with pytest.raises(SchemaError, match="newer than this code"):
-        init_schema(engine)                     # code at version 2 refuses a version 3 database
+        init_schema(engine)                     # today's code refuses a database of a newer version
 
 
 def test_failed_migration_leaves_the_old_version(tmp_path):

@@ -3,6 +3,7 @@ resuming, timeouts, the sweep, withdrawal, and every bad request the issue lists
 
 from __future__ import annotations
 
+import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,7 @@ from app.main import create_app  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.testing import FakeClock, build_test_dataset, study_toml  # noqa: E402
 from model.env.grid import chebyshev, move  # noqa: E402
+from pgtest import db_url  # noqa: E402
 
 
 @dataclass
@@ -47,7 +49,7 @@ def make_web(tmp_path: Path, dataset_path: Path, **study) -> Web:
     clock = FakeClock()
     f = tmp_path / "study.toml"
     f.write_text(study_toml(dataset_path, **study))
-    app = create_app(Settings(database_url=f"sqlite:///{tmp_path}/db.sqlite", studies=[f]), clock=clock)
+    app = create_app(Settings(database_url=db_url(tmp_path), studies=[f]), clock=clock)
     return Web(app, clock, tmp_path)
 
 
@@ -203,18 +205,23 @@ def test_consent_needs_a_choice(web):
     assert r.status_code == 400 and web.count(m.Participant) == 0 and web.count(m.Refusal) == 0
 
 
-def test_same_id_resumes_and_never_starts_twice(web):
+def test_same_id_resumes_only_with_the_resume_code_and_never_starts_twice(web):
     a = web.client()
     join(a, "PROLIFIC_PID=pid42&STUDY_ID=st1&SESSION_ID=se1")
+    code = re.search(r"Your resume code: <strong>([A-Z0-9-]+)</strong>", a.get("/s/t/instructions").text).group(1)
     a.post("/api/s/t/practice")
-    b = web.client()   # another browser, same Prolific id
+    b = web.client()   # another browser, same Prolific id: an id in a link is no secret
     r = b.get("/s/t?PROLIFIC_PID=pid42&STUDY_ID=st1&SESSION_ID=se1", follow_redirects=False)
+    assert r.status_code == 200 and "resume code" in r.text and code not in r.text
+    assert b.get("/api/s/t/session").status_code == 401           # no takeover
+    r = b.post("/s/t/consent", data={"decision": "accept", "PROLIFIC_PID": "pid42"}, follow_redirects=False)
+    assert r.status_code == 200 and "resume code" in r.text       # consenting again does not take over either
+    r = b.post("/s/t/resume", data={"PROLIFIC_PID": "pid42", "resume_code": "WRONG123"}, follow_redirects=False)
+    assert r.status_code == 403 and a.get("/api/s/t/session").json()["state"] == "practising"
+    r = b.post("/s/t/resume", data={"PROLIFIC_PID": "pid42", "resume_code": code.lower()}, follow_redirects=False)
     assert r.status_code == 303 and r.headers["location"] == "/s/t/play"
     assert b.get("/api/s/t/session").json()["state"] == "practising"
     assert a.get("/api/s/t/session").status_code == 401          # the newest browser holds the session
-    # posting the consent form again resumes too
-    r = b.post("/s/t/consent", data={"decision": "accept", "PROLIFIC_PID": "pid42"}, follow_redirects=False)
-    assert r.status_code == 303
     assert web.count(m.Participant) == 1
     with web.db() as db:
         p = db.scalar(select(m.Participant))

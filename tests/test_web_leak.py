@@ -26,6 +26,7 @@ from app.settings import Settings  # noqa: E402
 from app.testing import FakeClock, build_test_dataset, study_toml  # noqa: E402
 from model.env.grid import chebyshev, move  # noqa: E402
 from model.env.patches import patch_at  # noqa: E402
+from pgtest import db_url  # noqa: E402
 
 ALLOWED_KEYS = (set(GameOut.model_fields) | set(SessionOut.model_fields) | set(SeenOut.model_fields)
                 | set(GridOut.model_fields) | {"error", "detail"})
@@ -63,7 +64,7 @@ def test_whole_games_leak_nothing(dataset, tmp_path):
     clock = FakeClock()
     f = tmp_path / "s.toml"
     f.write_text(study_toml(dataset.path, per_difficulty={3: 1}))
-    app = create_app(Settings(database_url=f"sqlite:///{tmp_path}/db.sqlite", studies=[f]), clock=clock)
+    app = create_app(Settings(database_url=db_url(tmp_path), studies=[f]), clock=clock)
     seen_responses = []
     c = TestClient(app, base_url="http://testserver")
 

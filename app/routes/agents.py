@@ -4,16 +4,15 @@ checkpoint, an agent's trajectory for a game, and the policy's distribution at a
 from __future__ import annotations
 
 from concurrent.futures import TimeoutError as FutureTimeout
-from datetime import datetime
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse
-from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from app import models as m
-from app.deps import get_db, now
+from app.deps import AppState, Now
 from app.errors import ApiError, not_found
-from app.researcher_deps import checked_form, csrf_header, researcher, rstudy
+from app.researcher_deps import CsrfResearcher, Researcher, RStudy, checked_form
 from app.routes.researcher import back, render
 from app.services import agent_runner as ar
 from app.services import researcher as rs
@@ -25,38 +24,45 @@ router = APIRouter(prefix="/researcher")
 UPLOAD_PATH = "/researcher/studies/{study_id}/agents/upload"
 
 
-def _agent_name(db: Session, st: LoadedStudy, name: str) -> str:
+def _agent_name(db, st: LoadedStudy, name: str) -> str:
     names = ar.agent_names(db, st)
     if name not in names:
         raise not_found(f"study {st.id!r} has no agent {name!r} (agents: {', '.join(names) or 'none'})")
     return name
 
 
-def _game(db: Session, st: LoadedStudy, key: str) -> GameSpec:
+def _game(db, st: LoadedStudy, key: str) -> GameSpec:
     if key in st.by_key:
         return st.by_key[key]
-    row = db.get(m.Game, key)
+    row = db.get(m.Game, key) if len(key) <= 200 else None
     if row is None or row.dataset_hash != st.dataset.hash:
         raise not_found(f"no game {key!r} in study {st.id!r}'s dataset")
     return ar.spec_from_game_row(row, st.definition.games.time_limit_s)
 
 
 @router.get("/studies/{study_id}/agents", response_class=HTMLResponse)
-def agents_page(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
-                db: Session = Depends(get_db), done: str | None = None, error: str | None = None):
-    return render(request, "agents.html", s, st=st, agents=rs.agents_status(db, request.app.state.runner, st),
-                  done=done, error=error,
-                  max_mb=request.app.state.settings.upload_max_bytes // (1024 * 1024))
+def agents_page(request: Request, st: RStudy, s: Researcher, app: AppState, done: str | None = None,
+                error: str | None = None):
+    with app.db.read() as db:
+        return render(request, "agents.html", s, st=st, agents=rs.agents_status(db, app.runner, st),
+                      done=done, error=error, max_mb=app.settings.upload_max_bytes // (1024 * 1024))
+
+
+def _names(app, st: LoadedStudy) -> list[str]:
+    with app.db.read() as db:
+        return ar.agent_names(db, st)
 
 
 @router.post("/studies/{study_id}/agents/run")
-async def run_agents(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
-                     db: Session = Depends(get_db)):
+async def run_agents(request: Request, st: RStudy, s: Researcher, app: AppState):
     form = await checked_form(request, s)
-    names = ar.agent_names(db, st)
     only = form.get("agent")
-    db.commit()
-    jobs = request.app.state.runner.ensure_study(st, [only] if only in names else None)
+
+    def work():
+        names = _names(app, st)
+        return app.runner.ensure_study(st, [only] if only in names else None)
+
+    jobs = await run_in_threadpool(work)
     where = form.get("back") if form.get("back") in ("agents", "study") else "agents"
     url = f"/researcher/studies/{st.id}" + ("/agents" if where == "agents" else "")
     return back(url, done=f"queued {sum(j.total for j in jobs)} games for {len(jobs)} agents" if jobs
@@ -64,25 +70,23 @@ async def run_agents(request: Request, st: LoadedStudy = Depends(rstudy), s: m.R
 
 
 @router.post("/studies/{study_id}/agents/upload")
-async def upload_agent(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
-                       db: Session = Depends(get_db), t: datetime = Depends(now)):
+async def upload_agent(request: Request, st: RStudy, s: Researcher, app: AppState, t: Now):
     form = await checked_form(request, s)
     f = form.get("checkpoint")
     if f is None or not hasattr(f, "read"):
         return back(f"/researcher/studies/{st.id}/agents", error="choose a checkpoint file to upload")
     data = await f.read()
-    limit = request.app.state.settings.upload_max_bytes
+    limit = app.settings.upload_max_bytes
     if len(data) > limit:
         return back(f"/researcher/studies/{st.id}/agents", error=f"the file is over {limit} bytes")
     try:
-        rec = add_uploaded_agent(db, request.app.state.runner, st, data, f.filename or "upload", str(form.get("name", "")),
-                                 form.get("privileged") == "1", request.app.state.settings.uploads_dir, t)
+        rec = await run_in_threadpool(add_uploaded_agent, app.db, app.runner, st, data, f.filename or "upload",
+                                      str(form.get("name", "")), form.get("privileged") == "1",
+                                      app.settings.uploads_dir, t)
     except UploadError as e:
-        db.rollback()
         return back(f"/researcher/studies/{st.id}/agents", error=f"refused: {e}")
-    db.commit()
     if form.get("run") == "1":
-        request.app.state.runner.ensure_study(st, [rec.name])
+        await run_in_threadpool(app.runner.ensure_study, st, [rec.name])
     return back(f"/researcher/studies/{st.id}/agents", done=f"added agent {rec.name!r} ({rec.kind}, sha256 "
                                                             f"{rec.checkpoint_sha256[:12]})")
 
@@ -90,28 +94,24 @@ async def upload_agent(request: Request, st: LoadedStudy = Depends(rstudy), s: m
 # -- the model server's API ----------------------------------------------------------------------
 
 @router.get("/api/studies/{study_id}/agents")
-def list_agents(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
-                db: Session = Depends(get_db)):
-    return {"study": st.id, "agents": rs.agents_status(db, request.app.state.runner, st)}
+def list_agents(st: RStudy, s: Researcher, app: AppState):
+    with app.db.read() as db:
+        return {"study": st.id, "agents": rs.agents_status(db, app.runner, st)}
 
 
 @router.post("/api/studies/{study_id}/agents/run")
-def run_agents_api(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(csrf_header),
-                   db: Session = Depends(get_db)):
-    db.commit()
-    jobs = request.app.state.runner.ensure_study(st)
+def run_agents_api(st: RStudy, s: CsrfResearcher, app: AppState):
+    jobs = app.runner.ensure_study(st)
     return {"jobs": [j.to_dict() for j in jobs]}
 
 
 @router.get("/api/studies/{study_id}/agents/{name}/trajectory")
-def agent_trajectory(request: Request, name: str, game: str, st: LoadedStudy = Depends(rstudy),
-                     s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db)):
+def agent_trajectory(name: str, game: str, st: RStudy, s: Researcher, app: AppState):
     """The agent's game (played now if it has not played it yet; then stored)."""
-    name = _agent_name(db, st, name)
-    spec = _game(db, st, game)
-    db.commit()
+    with app.db.read() as db:
+        name, spec = _agent_name(db, st, name), _game(db, st, game)
     try:
-        t = request.app.state.runner.trajectory(st, name, spec)
+        t = app.runner.trajectory(st, name, spec)
     except FutureTimeout:
         raise ApiError(503, "busy", "the agents' worker did not answer in time; try again") from None
     rec = t.to_dict()
@@ -120,19 +120,17 @@ def agent_trajectory(request: Request, name: str, game: str, st: LoadedStudy = D
 
 
 @router.get("/api/studies/{study_id}/agents/{name}/policy")
-def agent_policy(request: Request, name: str, game: str, actions: str = "", st: LoadedStudy = Depends(rstudy),
-                 s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db)):
+def agent_policy(name: str, game: str, st: RStudy, s: Researcher, app: AppState, actions: str = ""):
     """The policy's distribution over the 8 moves at the state reached from the game's start by
     `actions` (comma-separated, 0 = up then clockwise), and at every state on the way."""
-    name = _agent_name(db, st, name)
-    spec = _game(db, st, game)
+    with app.db.read() as db:
+        name, spec = _agent_name(db, st, name), _game(db, st, game)
     try:
         path = [int(a) for a in actions.split(",") if a.strip() != ""]
     except ValueError:
         raise ApiError(422, "invalid_request", f"actions must be comma-separated integers 0..7, got {actions!r}") from None
-    db.commit()
     try:
-        out = request.app.state.runner.probe(st, name, spec, path)
+        out = app.runner.probe(st, name, spec, path)
     except FutureTimeout:
         raise ApiError(503, "busy", "the agents' worker did not answer in time; try again") from None
     except ar.ProbeError as e:

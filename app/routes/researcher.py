@@ -8,37 +8,38 @@ import secrets
 import tempfile
 from datetime import datetime
 from pathlib import Path
+from typing import Annotated
 from urllib.parse import urlencode
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Form, Request
 from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Response
-from sqlalchemy import select
-from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from app import models as m
-from app.deps import get_db, now
+from app.deps import AppState, Now
 from app.errors import ApiError, not_found
-from app.researcher_deps import PageError, checked_form, researcher, rstudy
+from app.researcher_deps import PageError, Researcher, RStudy, checked_form
 from app.services import agent_runner as ar
 from app.services import exports as ex
+from app.services import participants as pp
 from app.services import replay as rp
 from app.services import researcher as rs
 from app.services import researcher_auth as auth
 from app.services import statistics as stats
-from app.services.images import to_png
 from app.services.records import trajectory
 from app.services.studies import LoadedStudy
-from model.env.patches import BLACK, patch_at
 
 router = APIRouter(prefix="/researcher")
 OUTCOMES = ("success", "out_of_moves", "timeout")
 FIGURES = ("success-by-difficulty.png",)
 MAX_RESAMPLES = 20000
+FormField = Annotated[str, Form(max_length=1000)]
 
 
 def render(request: Request, name: str, session: m.ResearcherSession | None, status: int = 200, **ctx) -> HTMLResponse:
-    ctx.setdefault("studies", list(request.app.state.studies.values()))
-    return request.app.state.templates.TemplateResponse(
+    services = request.app.state.services
+    ctx.setdefault("studies", list(services.studies.values()))
+    return services.templates.TemplateResponse(
         request, f"researcher/{name}", {"rsession": session, **ctx}, status_code=status)
 
 
@@ -54,11 +55,12 @@ def _safe_next(url: str | None) -> str:
 
 
 def _login_page(request: Request, next_url: str, error: str | None = None, status: int = 200) -> HTMLResponse:
+    settings = request.app.state.services.settings
     token = secrets.token_urlsafe(24)
     resp = render(request, "login.html", None, status, next_url=_safe_next(next_url), login_token=token, error=error,
-                  user=request.app.state.settings.researcher_user)
+                  user=settings.researcher_user)
     resp.set_cookie(auth.LOGIN_COOKIE, token, max_age=3600, httponly=True, samesite="strict",
-                    secure=request.app.state.settings.cookie_secure, path="/researcher/login")
+                    secure=settings.cookie_secure, path="/researcher/login")
     return resp
 
 
@@ -68,80 +70,85 @@ def login_page(request: Request, next: str = "/researcher"):
 
 
 @router.post("/login", response_class=HTMLResponse)
-async def login(request: Request, db: Session = Depends(get_db), t: datetime = Depends(now)):
-    form = await request.form()
-    next_url = _safe_next(form.get("next"))
-    cookie, field = request.cookies.get(auth.LOGIN_COOKIE), form.get("login_token")
-    if not cookie or not field or not secrets.compare_digest(cookie, str(field)):
+def login(request: Request, app: AppState, t: Now, username: FormField = "", password: FormField = "",
+          login_token: FormField = "", next: FormField = ""):
+    """A plain function: the scrypt hash (~45 ms) runs in the thread pool, not on the event loop."""
+    next_url = _safe_next(next)
+    cookie = request.cookies.get(auth.LOGIN_COOKIE)
+    if not cookie or not login_token or not secrets.compare_digest(cookie, login_token):
         return _login_page(request, next_url, "The login form had expired. Please try again.", 403)
-    client = request.client.host if request.client else "?"
-    limiter: auth.FailedLogins = request.app.state.failed_logins
-    if limiter.blocked(client):
-        return _login_page(request, next_url, "Too many failed attempts. Wait a few minutes and try again.", 429)
-    secret = auth.login(db, request.app.state.researcher_credentials, request.app.state.settings,
-                        str(form.get("username", "")), str(form.get("password", "")), t)
+    client = request.client.host if request.client else "?"     # the peer, or what a trusted proxy said
+    with app.db.write() as db:
+        if app.throttle.blocked(db, app.settings.researcher_user, client, t):
+            return _login_page(request, next_url, "Too many failed attempts. Wait a few minutes and try again.", 429)
+    with app.db.write() as db:      # (not holding the write lock while hashing)
+        secret = auth.login(db, app.credentials, app.settings, username, password, t)
+        if secret is None:
+            app.throttle.failed(db, app.settings.researcher_user, client, t)
+        else:
+            app.throttle.succeeded(db, app.settings.researcher_user, client, t)
     if secret is None:
-        limiter.failed(client)
         return _login_page(request, next_url, "Wrong user name or password.", 401)
-    limiter.succeeded(client)
-    db.commit()
     resp = RedirectResponse(next_url, 303)
     resp.set_cookie(auth.COOKIE, secret, httponly=True, samesite="strict", path="/researcher",
-                    secure=request.app.state.settings.cookie_secure,
-                    max_age=int(request.app.state.settings.researcher_session_hours * 3600))
+                    secure=app.settings.cookie_secure, max_age=int(app.settings.researcher_session_hours * 3600))
     resp.delete_cookie(auth.LOGIN_COOKIE, path="/researcher/login")
     return resp
 
 
 @router.post("/logout")
-async def logout(request: Request, s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db)):
+async def logout(request: Request, s: Researcher, app: AppState):
     await checked_form(request, s)
-    auth.logout(db, request.cookies.get(auth.COOKIE))
-    db.commit()
+    await run_in_threadpool(_logout, app, request.cookies.get(auth.COOKIE))
     resp = RedirectResponse("/researcher/login", 303)
     resp.delete_cookie(auth.COOKIE, path="/researcher")
     return resp
 
 
+def _logout(app, secret: str | None) -> None:
+    with app.db.write() as db:
+        auth.logout(db, secret)
+
+
 # -- overview and progress -------------------------------------------------------------------------
 
-def _agents_status(db: Session, request: Request, st: LoadedStudy) -> list[dict]:
-    return rs.agents_status(db, request.app.state.runner, st)
-
-
 @router.get("", response_class=HTMLResponse)
-def dashboard(request: Request, s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db),
-              t: datetime = Depends(now)):
-    rows = [(st, rs.progress(db, st, t)) for st in request.app.state.studies.values()]
-    return render(request, "dashboard.html", s, rows=rows)
+def dashboard(request: Request, s: Researcher, app: AppState, t: Now):
+    with app.db.read() as db:
+        rows = [(st, rs.progress(db, st, t)) for st in app.studies.values()]
+        return render(request, "dashboard.html", s, rows=rows)
 
 
 @router.get("/api/studies/{study_id}/progress")
-def progress_api(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
-                 db: Session = Depends(get_db), t: datetime = Depends(now)):
-    return {**rs.progress(db, st, t), "agents": _agents_status(db, request, st)}
+def progress_api(st: RStudy, s: Researcher, app: AppState, t: Now):
+    with app.db.read() as db:
+        return {**rs.progress(db, st, t), "agents": rs.agents_status(db, app.runner, st)}
 
 
 @router.get("/studies/{study_id}", response_class=HTMLResponse)
-def study_page(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
-               db: Session = Depends(get_db), t: datetime = Depends(now), done: str | None = None):
-    return render(request, "study.html", s, st=st, progress=rs.progress(db, st, t),
-                  participants=rs.participant_lines(db, st, t), agents=_agents_status(db, request, st), done=done,
-                  states=m.PARTICIPANT_STATES)
+def study_page(request: Request, st: RStudy, s: Researcher, app: AppState, t: Now, done: str | None = None):
+    with app.db.read() as db:
+        return render(request, "study.html", s, st=st, progress=rs.progress(db, st, t),
+                      participants=rs.participant_lines(db, st, t), agents=rs.agents_status(db, app.runner, st),
+                      done=done, states=m.PARTICIPANT_STATES)
 
 
 @router.post("/studies/{study_id}/open")
-async def open_study(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
-                     db: Session = Depends(get_db), t: datetime = Depends(now)):
+async def open_study(request: Request, st: RStudy, s: Researcher, app: AppState, t: Now):
     form = await checked_form(request, s)
-    rs.set_open(db, st.id, form.get("open") == "1", t)
-    db.commit()
-    return back(f"/researcher/studies/{st.id}", done="opened" if form.get("open") == "1" else "closed")
+    is_open = form.get("open") == "1"
+    await run_in_threadpool(_in_write, app, rs.set_open, st.id, is_open, t)
+    return back(f"/researcher/studies/{st.id}", done="opened" if is_open else "closed")
+
+
+def _in_write(app, fn, *args):
+    with app.db.write() as db:
+        return fn(db, *args)
 
 
 # -- participants ----------------------------------------------------------------------------------
 
-def _participant(db: Session, st: LoadedStudy, pid: int) -> m.Participant:
+def _participant(db, st: LoadedStudy, pid: int) -> m.Participant:
     p = rs.get_participant(db, st, pid)
     if p is None:
         raise PageError(404, "No such participant", f"Study {st.id!r} has no participant #{pid} (deleted?).")
@@ -149,48 +156,66 @@ def _participant(db: Session, st: LoadedStudy, pid: int) -> m.Participant:
 
 
 @router.get("/studies/{study_id}/participants/{pid}", response_class=HTMLResponse)
-def participant_page(request: Request, pid: int, st: LoadedStudy = Depends(rstudy),
-                     s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db),
-                     t: datetime = Depends(now), done: str | None = None):
-    p = _participant(db, st, pid)
-    plays = sorted(p.plays, key=lambda x: x.ordinal)
-    events = db.scalars(select(m.Event).where(m.Event.participant_id == p.id).order_by(m.Event.id)).all()
-    return render(request, "participant.html", s, st=st, p=p, line=rs.participant_line(p, t), plays=plays,
-                  events=events, done=done, time_used=stats.time_used_s)
+def participant_page(request: Request, pid: int, st: RStudy, s: Researcher, app: AppState, t: Now,
+                     done: str | None = None):
+    with app.db.read() as db:
+        p = _participant(db, st, pid)
+        plays = sorted(p.plays, key=lambda x: x.ordinal)
+        return render(request, "participant.html", s, st=st, p=p, line=rs.participant_line(p, t), plays=plays,
+                      events=rs.events_of(db, p), done=done, time_used=stats.time_used_s)
 
 
 @router.post("/studies/{study_id}/participants/{pid}/withdraw")
-async def withdraw_participant(request: Request, pid: int, st: LoadedStudy = Depends(rstudy),
-                               s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db),
-                               t: datetime = Depends(now)):
+async def withdraw_participant(request: Request, pid: int, st: RStudy, s: Researcher, app: AppState, t: Now):
     await checked_form(request, s)
-    p = _participant(db, st, pid)
-    changed = rs.withdraw(db, p, t)
-    db.commit()
+
+    def work():
+        with app.db.write() as db:
+            return rs.withdraw(db, _participant(db, st, pid), t)
+
+    changed = await run_in_threadpool(work)
     return back(f"/researcher/studies/{st.id}/participants/{pid}", done="withdrawn" if changed else "already")
 
 
+@router.post("/studies/{study_id}/participants/{pid}/resume-code")
+async def reissue_resume_code(request: Request, pid: int, st: RStudy, s: Researcher, app: AppState, t: Now):
+    """A new resume code for a participant who changed browser and lost theirs (shown once here)."""
+    await checked_form(request, s)
+
+    def work():
+        with app.db.write() as db:
+            return pp.reissue_resume_code(db, _participant(db, st, pid), t)
+
+    code = await run_in_threadpool(work)
+    return back(f"/researcher/studies/{st.id}/participants/{pid}",
+                done=f"new resume code {code[:4]}-{code[4:]}: give it to the participant")
+
+
 @router.get("/studies/{study_id}/participants/{pid}/delete", response_class=HTMLResponse)
-def confirm_delete(request: Request, pid: int, st: LoadedStudy = Depends(rstudy),
-                   s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db), error: str | None = None):
-    p = _participant(db, st, pid)
-    n_moves = sum(len(x.moves) for x in p.plays)
-    n_events = len(db.scalars(select(m.Event.id).where(m.Event.participant_id == p.id)).all())
-    return render(request, "delete.html", s, st=st, p=p, n_plays=len(p.plays), n_moves=n_moves, n_events=n_events,
-                  error=error)
+def confirm_delete(request: Request, pid: int, st: RStudy, s: Researcher, app: AppState, error: str | None = None):
+    with app.db.read() as db:
+        p = _participant(db, st, pid)
+        n = rs.delete_preview(db, p)
+        return render(request, "delete.html", s, st=st, p=p, n_plays=n["plays"], n_moves=n["moves"],
+                      n_events=n["events"], error=error)
 
 
 @router.post("/studies/{study_id}/participants/{pid}/delete")
-async def delete_participant(request: Request, pid: int, st: LoadedStudy = Depends(rstudy),
-                             s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db),
-                             t: datetime = Depends(now)):
+async def delete_participant(request: Request, pid: int, st: RStudy, s: Researcher, app: AppState, t: Now):
     form = await checked_form(request, s)
-    p = _participant(db, st, pid)
-    if form.get("confirm", "").strip() != p.external_id:
+    confirm = str(form.get("confirm", "")).strip()
+
+    def work():
+        with app.db.write() as db:
+            p = _participant(db, st, pid)
+            if confirm != p.external_id:
+                return None
+            return rs.delete_participant(db, p, t)
+
+    counts = await run_in_threadpool(work)
+    if counts is None:
         return back(f"/researcher/studies/{st.id}/participants/{pid}/delete",
                     error="Type the participant's id exactly to confirm.")
-    counts = rs.delete_participant(db, p, t)
-    db.commit()
     return back(f"/researcher/studies/{st.id}", done=f"deleted participant #{pid}: {counts['plays']} games, "
                                                      f"{counts['moves']} moves, {counts['events']} events")
 
@@ -198,70 +223,58 @@ async def delete_participant(request: Request, pid: int, st: LoadedStudy = Depen
 # -- games and replays -------------------------------------------------------------------------------
 
 @router.get("/studies/{study_id}/games", response_class=HTMLResponse)
-def games_page(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
-               db: Session = Depends(get_db), difficulty: str = "", outcome: str = "", participant: str = "",
-               practice: str = ""):
-    q = (select(m.Play).join(m.Participant, m.Play.participant_id == m.Participant.id)
-         .where(m.Play.study_id == st.id, m.Play.actor_kind == m.HUMAN, m.Play.status == m.DONE)
-         .order_by(m.Play.id))
-    if practice != "1":
-        q = q.where(m.Play.practice.is_(False))
-    if outcome in OUTCOMES:
-        q = q.where(m.Play.outcome == outcome)
-    if participant:
-        q = q.where(m.Play.actor == participant)
-    plays = [p for p in db.scalars(q) if not difficulty.isdigit() or p.game.difficulty == int(difficulty)]
-    names = ar.agent_names(db, st)
-    by_agent = {n: ar.stored_plays(db, n, {p.game_key for p in plays}) for n in names}
-    people = db.scalars(select(m.Participant.external_id).where(m.Participant.study_id == st.id)
-                        .order_by(m.Participant.external_id)).all()
-    ds = sorted(st.scored_pool)
-    return render(request, "games.html", s, st=st, plays=plays, names=names, by_agent=by_agent, people=people,
-                  difficulties=ds, outcomes=OUTCOMES,
-                  f={"difficulty": difficulty, "outcome": outcome, "participant": participant, "practice": practice},
-                  time_used=stats.time_used_s)
+def games_page(request: Request, st: RStudy, s: Researcher, app: AppState, difficulty: str = "", outcome: str = "",
+               participant: str = "", practice: str = ""):
+    with app.db.read() as db:
+        plays = rs.finished_human_plays(db, st, difficulty, outcome if outcome in OUTCOMES else "", participant,
+                                        practice == "1")
+        names = ar.agent_names(db, st)
+        by_agent = {n: ar.stored_plays(db, n, {p.game_key for p in plays}) for n in names}
+        return render(request, "games.html", s, st=st, plays=plays, names=names, by_agent=by_agent,
+                      people=rs.participant_ids(db, st), difficulties=sorted(st.scored_pool), outcomes=OUTCOMES,
+                      f={"difficulty": difficulty, "outcome": outcome, "participant": participant,
+                         "practice": practice},
+                      time_used=stats.time_used_s)
 
 
-def _human_play(db: Session, st: LoadedStudy, play_id: int) -> m.Play:
-    p = db.get(m.Play, play_id)
-    if p is None or p.study_id != st.id or p.actor_kind != m.HUMAN:
+def _human_play(db, st: LoadedStudy, play_id: int) -> m.Play:
+    p = rs.human_play(db, st, play_id)
+    if p is None:
         raise not_found(f"study {st.id!r} has no human game #{play_id}")
     return p
 
 
 @router.get("/studies/{study_id}/replay/{play_id}", response_class=HTMLResponse)
-def replay_page(request: Request, play_id: int, st: LoadedStudy = Depends(rstudy),
-                s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db), agent: str = ""):
-    p = db.get(m.Play, play_id)
-    if p is None or p.study_id != st.id or p.actor_kind != m.HUMAN:
-        raise PageError(404, "No such game", f"Study {st.id!r} has no human game #{play_id}.")
-    names = ar.agent_names(db, st)
-    return render(request, "replay.html", s, st=st, play=p, names=names, agent=agent if agent in names else
-                  (names[0] if names else ""))
+def replay_page(request: Request, play_id: int, st: RStudy, s: Researcher, app: AppState, agent: str = ""):
+    with app.db.read() as db:
+        p = rs.human_play(db, st, play_id)
+        if p is None:
+            raise PageError(404, "No such game", f"Study {st.id!r} has no human game #{play_id}.")
+        names = ar.agent_names(db, st)
+        return render(request, "replay.html", s, st=st, play=p, names=names, agent=agent if agent in names else
+                      (names[0] if names else ""))
 
 
 @router.get("/api/studies/{study_id}/replay/{play_id}")
-def replay_api(request: Request, play_id: int, st: LoadedStudy = Depends(rstudy),
-               s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db), agent: str = ""):
-    p = _human_play(db, st, play_id)
-    human = trajectory(p)
-    names = ar.agent_names(db, st)
+def replay_api(play_id: int, st: RStudy, s: Researcher, app: AppState, agent: str = ""):
+    with app.db.read() as db:       # read what is needed, then let go of the database while agents play
+        p = _human_play(db, st, play_id)
+        human, used = trajectory(p), stats.time_used_s(p)
+        names = ar.agent_names(db, st)
     if agent and agent not in names:
         raise not_found(f"study {st.id!r} has no agent {agent!r} (agents: {', '.join(names) or 'none'})")
     name = agent or (names[0] if names else None)
-    runner: ar.AgentRunner = request.app.state.runner
     agent_traj = probe = error = None
     if name:
-        db.commit()     # release the database while the worker plays (it writes the agent's game)
         try:
-            agent_traj = runner.trajectory(st, name, human.game)
+            agent_traj = app.runner.trajectory(st, name, human.game)
             if agent_traj.steps and agent_traj.steps[0].action >= 0:
-                probe = runner.probe(st, name, human.game, [x.action for x in human.steps])
+                probe = app.runner.probe(st, name, human.game, [x.action for x in human.steps])
         except ar.ProbeError as e:
             error = f"no distribution along the human's path: {e}"
         except Exception as e:  # noqa: BLE001 - shown on the page; the replay still shows the human
             error = f"{name} could not play this game: {type(e).__name__}: {e}"
-    return rp.replay_view(st, p, human, stats.time_used_s(p), agent_traj, error, probe, names, name)
+    return rp.replay_view(st, p, human, used, agent_traj, error, probe, names, name)
 
 
 def _png(data: bytes) -> Response:
@@ -269,42 +282,40 @@ def _png(data: bytes) -> Response:
 
 
 @router.get("/img/{study_id}/play/{play_id}/area.png")
-def area_image(play_id: int, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
-               db: Session = Depends(get_db)):
-    p = _human_play(db, st, play_id)
-    area = st.dataset.areas[st.dataset.index_of(p.game.area_id)]
-    return _png(to_png(area[:3]))
+def area_image(play_id: int, st: RStudy, s: Researcher, app: AppState):
+    with app.db.read() as db:
+        area_id = _human_play(db, st, play_id).game.area_id
+    return _png(st.images.area_png(area_id))
 
 
 @router.get("/img/{study_id}/play/{play_id}/patch/{row}/{col}.png")
-def patch_image(play_id: int, row: int, col: int, st: LoadedStudy = Depends(rstudy),
-                s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db)):
-    p = _human_play(db, st, play_id)
+def patch_image(play_id: int, row: int, col: int, st: RStudy, s: Researcher, app: AppState):
     if max(abs(row), abs(col)) > 60:
         raise ApiError(422, "invalid_request", "cell out of range")
-    area = st.dataset.areas[st.dataset.index_of(p.game.area_id)]
-    return _png(to_png(patch_at(area, st.grid, (row, col), fill=BLACK)))
+    with app.db.read() as db:
+        area_id = _human_play(db, st, play_id).game.area_id
+    return _png(st.images.png(area_id, (row, col)))
 
 
 # -- the comparison ------------------------------------------------------------------------------
 
-def _report(db: Session, st: LoadedStudy, t: datetime, resamples: int | None, seed: int | None):
+def _report(app, st: LoadedStudy, t: datetime, resamples: int | None, seed: int | None):
     n = 2000 if resamples is None else resamples
     if not 0 <= n <= MAX_RESAMPLES:
         raise ApiError(422, "invalid_request", f"resamples must lie in 0..{MAX_RESAMPLES}")
-    return stats.report(stats.load(db, st), n, 0 if seed is None else seed, t)
+    with app.db.read() as db:
+        data = stats.load(db, st)
+    return stats.report(data, n, 0 if seed is None else seed, t)
 
 
 @router.get("/studies/{study_id}/stats", response_class=HTMLResponse)
-def stats_page(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
-               db: Session = Depends(get_db), t: datetime = Depends(now), resamples: int | None = None,
+def stats_page(request: Request, st: RStudy, s: Researcher, app: AppState, t: Now, resamples: int | None = None,
                seed: int | None = None):
-    rep = _report(db, st, t, resamples, seed)
+    rep = _report(app, st, t, resamples, seed)
     missing = [r for r in rep["same_games"][1:] if r["coverage"][0] < r["coverage"][1]]
     missing += [r for r in rep["eval_list"]["rows"] if r["coverage"][0] < r["coverage"][1]]
     if missing:
-        db.commit()
-        request.app.state.runner.ensure_study(st)     # the page reloads itself until they are in
+        app.runner.ensure_study(st)     # the page reloads itself until they are in
     header, drows = stats.difficulty_rows(rep)
     q = urlencode({k: v for k, v in (("resamples", resamples), ("seed", seed)) if v is not None})
     return render(request, "stats.html", s, st=st, rep=rep, main=stats.main_rows(rep), main_header=stats.MAIN_HEADER,
@@ -314,24 +325,22 @@ def stats_page(request: Request, st: LoadedStudy = Depends(rstudy), s: m.Researc
 
 
 @router.get("/studies/{study_id}/report.{fmt}")
-def report_file(request: Request, fmt: str, st: LoadedStudy = Depends(rstudy),
-                s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db),
-                t: datetime = Depends(now), resamples: int | None = None, seed: int | None = None):
-    rep = _report(db, st, t, resamples, seed)
+def report_file(fmt: str, st: RStudy, s: Researcher, app: AppState, t: Now, resamples: int | None = None,
+                seed: int | None = None):
+    if fmt not in ("json", "md"):
+        raise not_found("reports are report.json or report.md")
+    rep = _report(app, st, t, resamples, seed)
     disp = {"content-disposition": f'attachment; filename="{st.id}-report.{fmt}"'}
     if fmt == "json":
         return JSONResponse(rep, headers=disp)
-    if fmt == "md":
-        return Response(stats.markdown(rep), media_type="text/markdown; charset=utf-8", headers=disp)
-    raise not_found("reports are report.json or report.md")
+    return Response(stats.markdown(rep), media_type="text/markdown; charset=utf-8", headers=disp)
 
 
 @router.get("/studies/{study_id}/figures/{name}")
-def figure(request: Request, name: str, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
-           db: Session = Depends(get_db), t: datetime = Depends(now), seed: int | None = None, download: int = 0):
+def figure(name: str, st: RStudy, s: Researcher, app: AppState, t: Now, seed: int | None = None, download: int = 0):
     if name not in FIGURES:
         raise not_found(f"figures are {', '.join(FIGURES)}")
-    rep = _report(db, st, t, 0, seed)      # the figure needs no bootstrap
+    rep = _report(app, st, t, 0, seed)      # the figure needs no bootstrap
     with tempfile.TemporaryDirectory() as tmp:
         made = stats.figures(rep, Path(tmp))
         if name not in made:
@@ -346,22 +355,19 @@ def figure(request: Request, name: str, st: LoadedStudy = Depends(rstudy), s: m.
 # -- exports -------------------------------------------------------------------------------------
 
 @router.get("/studies/{study_id}/export", response_class=HTMLResponse)
-def export_page(request: Request, st: LoadedStudy = Depends(rstudy), s: m.ResearcherSession = Depends(researcher),
-                db: Session = Depends(get_db)):
+def export_page(request: Request, st: RStudy, s: Researcher):
     return render(request, "export.html", s, st=st, files=ex.FILES, schemas=ex.SCHEMAS)
 
 
 @router.get("/studies/{study_id}/export/{name}")
-def export_file(request: Request, name: str, st: LoadedStudy = Depends(rstudy),
-                s: m.ResearcherSession = Depends(researcher), db: Session = Depends(get_db), practice: int = 0,
-                withdrawn: int = 0):
+def export_file(name: str, st: RStudy, s: Researcher, app: AppState, practice: int = 0, withdrawn: int = 0):
     opts = ex.ExportOptions(include_practice=bool(practice), include_withdrawn=bool(withdrawn))
-    if name == "all.zip":
+    if name != "all.zip" and name not in ex.FILES:
+        raise not_found(f"exports are {', '.join(ex.FILES)} and all.zip")
+    with app.db.read() as db:
         files = ex.csv_files(db, st, opts)
+    if name == "all.zip":
         return Response(ex.zip_bytes(files, f"{st.id}-export"), media_type="application/zip",
                         headers={"content-disposition": f'attachment; filename="{st.id}-export.zip"'})
-    if name not in ex.FILES:
-        raise not_found(f"exports are {', '.join(ex.FILES)} and all.zip")
-    text = ex.csv_files(db, st, opts)[name]
-    return Response(text.encode("utf-8"), media_type="text/csv; charset=utf-8",
+    return Response(files[name].encode("utf-8"), media_type="text/csv; charset=utf-8",
                     headers={"content-disposition": f'attachment; filename="{st.id}-{name}"'})

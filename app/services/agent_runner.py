@@ -32,9 +32,10 @@ from typing import Any, Callable
 import numpy as np
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm import Session
 
 from app import models as m
+from app.db import Database
 from app.services.records import store_trajectory, trajectory
 from app.services.studies import LoadedStudy
 from app.studies import StudyError
@@ -141,16 +142,16 @@ def play_game(agent: Agent, study: LoadedStudy, game: GameSpec, forced: list[int
                 rng=game_rng(study.definition.agents.seed, game), forced_actions=forced)
 
 
-def stored_or_play(sessions: sessionmaker, clock: Callable[[], datetime], study: LoadedStudy, name: str,
+def stored_or_play(sessions: Database, clock: Callable[[], datetime], study: LoadedStudy, name: str,
                    game: GameSpec, agent_for: Callable[[str], Agent]) -> tuple[Trajectory, bool]:
     """The agent's game: from the database, else played now and stored. (trajectory, computed)"""
-    with sessions() as db:
+    with sessions.read() as db:
         p = stored_plays(db, name, [game.key]).get(game.key)
         if p is not None:
             return trajectory(p), False
     agent = agent_for(name)
     traj = play_game(agent, study, game)
-    with sessions() as db:
+    with sessions.write() as db:
         row = db.get(m.AgentRecord, name)
         meta = {"spec": row.spec, "kind": row.kind, "checkpoint_sha256": row.checkpoint_sha256,
                 "seed": study.definition.agents.seed,
@@ -164,13 +165,13 @@ def stored_or_play(sessions: sessionmaker, clock: Callable[[], datetime], study:
     return traj, True
 
 
-def run_missing(sessions: sessionmaker, clock: Callable[[], datetime], study: LoadedStudy,
+def run_missing(sessions: Database, clock: Callable[[], datetime], study: LoadedStudy,
                 progress: bool = True) -> int:
     """Play every missing (agent, game) of the study here and now (the command line's way;
     the server uses the worker). Returns how many games were played."""
     from tqdm.auto import tqdm
 
-    with sessions() as db:
+    with sessions.read() as db:
         names = agent_names(db, study)
         wanted = [g for _, g in study_games(db, study)]
         todo = []
@@ -181,7 +182,7 @@ def run_missing(sessions: sessionmaker, clock: Callable[[], datetime], study: Lo
 
     def agent_for(name: str) -> Agent:
         if name not in agents:
-            with sessions() as db:
+            with sessions.read() as db:
                 agents[name] = build_agent(db.get(m.AgentRecord, name))
         return agents[name]
 
@@ -217,7 +218,7 @@ class Job:
 class AgentRunner:
     """One worker thread that owns every Agent object (agents keep per-game state)."""
 
-    def __init__(self, sessions: sessionmaker, clock: Callable[[], datetime], threads: int = 0):
+    def __init__(self, sessions: Database, clock: Callable[[], datetime], threads: int = 0):
         self.sessions, self.clock, self.threads = sessions, clock, threads
         self._q: queue.PriorityQueue = queue.PriorityQueue()
         self._seq = itertools.count()
@@ -278,7 +279,7 @@ class AgentRunner:
 
     # ---- agents (worker thread)
     def _agent(self, name: str) -> Agent:
-        with self.sessions() as db:
+        with self.sessions.read() as db:
             row = db.get(m.AgentRecord, name)
             if row is None:
                 raise KeyError(f"no agent named {name!r}")
@@ -333,7 +334,7 @@ class AgentRunner:
     def ensure_study(self, study: LoadedStudy, agents: list[str] | None = None) -> list[Job]:
         """Queue every missing (agent, game) of the study: the humans' games, then the evaluation list."""
         jobs = []
-        with self.sessions() as db:
+        with self.sessions.read() as db:
             names = agents if agents is not None else agent_names(db, study)
             wanted = study_games(db, study)
             todo = {}

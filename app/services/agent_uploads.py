@@ -17,6 +17,7 @@ from pathlib import Path
 from sqlalchemy.orm import Session
 
 from app import models as m
+from app.db import Database
 from app.services import agent_runner as ar
 from app.services.studies import RESERVED_NAMES, LoadedStudy
 from model import checkpoint
@@ -40,8 +41,18 @@ def _load_checked(path: Path, filename: str) -> str:
     return kind
 
 
-def add_uploaded_agent(db: Session, runner: ar.AgentRunner, study: LoadedStudy, data: bytes, filename: str,
+def _name_free(db: Session, name: str, sha: str, kind: str) -> None:
+    old = db.get(m.AgentRecord, name)
+    if old is not None:
+        same = old.checkpoint_sha256 == sha and old.kind == kind
+        raise UploadError(f"an agent named {name!r} exists already"
+                          + (" (this very checkpoint)" if same else "; give this one another name"))
+
+
+def add_uploaded_agent(database: Database, runner: ar.AgentRunner, study: LoadedStudy, data: bytes, filename: str,
                        name: str, privileged: bool, uploads_dir: Path, now: datetime) -> m.AgentRecord:
+    """Check, keep and record an uploaded agent. The slow part (loading, building, a test game)
+    holds no transaction; the record is written in one short write at the end."""
     name = name.strip()
     if not data:
         raise UploadError("the file is empty")
@@ -71,11 +82,8 @@ def add_uploaded_agent(db: Session, runner: ar.AgentRunner, study: LoadedStudy, 
             raise UploadError(f"{filename}: the checkpoint does not build a {kind} agent ({e})") from None
         if agent.name.lower() in RESERVED_NAMES:
             raise UploadError(f"the name {agent.name!r} is kept for the participants; choose another")
-        old = db.get(m.AgentRecord, agent.name)
-        if old is not None:
-            same = old.checkpoint_sha256 == sha and old.kind == spec.kind
-            raise UploadError(f"an agent named {agent.name!r} exists already"
-                              + (" (this very checkpoint)" if same else "; give this one another name"))
+        with database.read() as db:
+            _name_free(db, agent.name, sha, spec.kind)
         if agent.needs_masks and (study.dataset.masks is None or study.dataset.building_class is None):
             raise UploadError(f"{agent.name!r} needs building masks, and dataset {study.dataset.name!r} has none")
         games = study.eval_list()
@@ -89,8 +97,9 @@ def add_uploaded_agent(db: Session, runner: ar.AgentRunner, study: LoadedStudy, 
         rec = m.AgentRecord(name=agent.name, spec=spec_text, kind=spec.kind, checkpoint_path=str(final),
                             checkpoint_sha256=sha, origin="upload", study_id=study.id,
                             meta={"filename": filename[:200], "checkpoint_kind": kind}, created_at=now)
-        db.add(rec)
-        db.flush()
+        with database.write() as db:
+            _name_free(db, agent.name, sha, spec.kind)      # again: another upload may have taken it meanwhile
+            db.add(rec)
         return rec
     finally:
         shutil.rmtree(staging, ignore_errors=True)

@@ -8,8 +8,11 @@ remain and games stay balanced after that; ties go to areas the participant has 
 then at random. The order of play is shuffled. Slots of participants unseen for the study's
 release time are released back to the pool (`release_abandoned`).
 
-All of this runs inside the request's transaction, which holds SQLite's write lock from its
-start (see app/db.py), so two participants joining at once cannot both take the same game.
+All of this runs inside the request's write transaction. On SQLite that holds the database's
+write lock from its start (app/db.py); on PostgreSQL `assign_scored` first locks the study's row
+(`SELECT ... FOR UPDATE`), so assignments of one study run one at a time across every worker
+and machine, while moves and everything else go on in parallel. Either way two participants
+joining at once cannot both take the same game.
 """
 
 from __future__ import annotations
@@ -48,9 +51,16 @@ def loads(db: Session, study: LoadedStudy) -> Counter:
     return Counter(dict(rows.all()))
 
 
+def lock_study(db: Session, study: LoadedStudy) -> None:
+    """Hold the study's row until the transaction ends (a no-op on SQLite, whose write
+    transactions are already one at a time)."""
+    db.execute(select(m.Study.id).where(m.Study.id == study.id).with_for_update())
+
+
 def assign_scored(db: Session, study: LoadedStudy, p: m.Participant, now: datetime,
                   rng: random.Random = _rng) -> list[m.Play]:
     """Give `p` scored games up to the study's mix (all of it at first, the released part on return)."""
+    lock_study(db, study)
     release_abandoned(db, study, now)
     held = [x for x in p.plays if not x.practice and x.status != m.RELEASED]
     held_keys = {x.game_key for x in held}

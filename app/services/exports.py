@@ -99,7 +99,7 @@ def _residual(p: m.Play) -> int | None:
 
 
 def _step_ratio(p: m.Play) -> float | None:
-    return p.n_moves / p.game.difficulty if p.outcome == "success" else None
+    return p.game.difficulty / p.n_moves if p.outcome == "success" and p.n_moves else None
 
 
 def _participant_id(r: PlayRow) -> str | None:
@@ -146,7 +146,8 @@ GAME_COLUMNS = COMMON + [
     Column("final_col", "integer", "both", "column of the last cell", lambda r: _final(r.play)[1]),
     Column("residual_distance", "integer", "both", "Chebyshev distance from the last cell to the goal",
            lambda r: _residual(r.play)),
-    Column("step_ratio", "number", "both", "successful games: moves / difficulty (1 = a shortest path)",
+    Column("step_ratio", "number", "both", "successful games: difficulty / moves, in (0, 1] (1 = a shortest path; "
+           "the work's definition)",
            lambda r: _step_ratio(r.play)),
     Column("started_at", "datetime", "both", "humans: when the clock started (UTC); agents: when stored",
            lambda r: r.play.started_at),

@@ -153,10 +153,12 @@ def view(db: Session, play: m.Play, grid: Grid, now: datetime, scored_index: int
     if play.status in (m.ASSIGNED, m.RELEASED):
         return out
     state = state_of(play, grid)
-    tokens = {(t.row, t.col): t.token for t in db.scalars(
-        select(m.PatchToken).where(m.PatchToken.play_id == play.id, m.PatchToken.role == SEEN))}
-    goal = db.scalar(select(m.PatchToken.token).where(m.PatchToken.play_id == play.id,
-                                                      m.PatchToken.role == GOAL))
+    tokens, goal = {}, None
+    for t in db.scalars(select(m.PatchToken).where(m.PatchToken.play_id == play.id)):   # one query for all
+        if t.role == SEEN:
+            tokens[(t.row, t.col)] = t.token
+        elif t.role == GOAL:
+            goal = t.token
     left = time_left_s(play, now) if play.status == m.STARTED else None
     out.update({
         "moves_made": state.moves_made, "moves_left": state.moves_left,

@@ -32,6 +32,10 @@ class PatchImages:
         self.grid = dataset.grid
         self.png = lru_cache(maxsize=cache_size)(self._png)
 
+    def area_png(self, area_id: str) -> bytes:
+        """The whole search area (the researcher's replay; never shown to participants)."""
+        return to_png(self.dataset.areas[self.dataset.index_of(area_id)][:3])
+
     def _png(self, area_id: str, cell: Cell) -> bytes:
         area = self.dataset.areas[self.dataset.index_of(area_id)]
         return to_png(patch_at(area, self.grid, cell, fill=BLACK))

@@ -8,6 +8,7 @@ first three.
 from __future__ import annotations
 
 import hashlib
+import hmac
 import re
 import secrets
 from dataclasses import dataclass
@@ -23,6 +24,7 @@ from app.services.studies import LoadedStudy
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_.@:+-]{1,128}$")
 CODE_ALPHABET = "ABCDEFGHJKLMNPQRSTUVWXYZ23456789"   # no 0/O, 1/I: codes are typed by hand
 ACTIVE = (m.CONSENTED, m.PRACTISING, m.PLAYING)
+TOUCH_EVERY = timedelta(seconds=10)
 
 
 @dataclass(frozen=True)
@@ -88,6 +90,26 @@ def new_code() -> str:
     return "".join(secrets.choice(CODE_ALPHABET) for _ in range(8))
 
 
+def resume_with_code(db: Session, study: LoadedStudy, p: m.Participant, code: str, now: datetime) -> str | None:
+    """A new cookie secret for another browser of `p` if `code` is p's resume code, else None."""
+    given = code.strip().upper().replace("-", "").replace(" ", "")
+    if not p.resume_code or not hmac.compare_digest(given.encode(), p.resume_code.encode()):
+        log(db, p, "resume_refused", now)
+        return None
+    secret = secrets.token_urlsafe(32)
+    p.cookie_hash = hash_secret(secret)
+    log(db, p, "resumed", now, detail={"via": "resume code"})
+    touch(db, study, p, now, force=True)
+    return secret
+
+
+def reissue_resume_code(db: Session, p: m.Participant, now: datetime) -> str:
+    """A new resume code (the researcher hands it to a participant who lost theirs)."""
+    p.resume_code = new_code()
+    log(db, p, "resume_code_reissued", now)
+    return p.resume_code
+
+
 def consent(db: Session, study: LoadedStudy, who: Identity, now: datetime,
             user_agent: str | None = None) -> tuple[m.Participant, str, bool]:
     """Join the study (or resume: the same id never starts twice). Returns (participant,
@@ -104,7 +126,8 @@ def consent(db: Session, study: LoadedStudy, who: Identity, now: datetime,
                       prolific_study_id=who.prolific_study_id, prolific_session_id=who.prolific_session_id,
                       cookie_hash=hash_secret(secret), state=m.CONSENTED,
                       completion_code=study.definition.completion.code or new_code(),
-                      consented_at=now, last_seen_at=now, user_agent=(user_agent or "")[:400] or None)
+                      consented_at=now, last_seen_at=now, user_agent=(user_agent or "")[:400] or None,
+                      resume_code=new_code())
     db.add(p)
     db.flush()
     log(db, p, "consented", now)
@@ -122,12 +145,17 @@ def log(db: Session, p: m.Participant | None, kind: str, now: datetime, study_id
                    play_id=play.id if play else None, kind=kind, at=now, client_ms=client_ms, detail=detail))
 
 
-def touch(db: Session, study: LoadedStudy, p: m.Participant, now: datetime) -> None:
+def touch(db: Session, study: LoadedStudy, p: m.Participant, now: datetime, force: bool = False) -> None:
     """The participant was seen now. One who had timed out is back: restore their state and
-    give them scored games again for the slots that were released."""
-    p.last_seen_at = now
+    give them scored games again for the slots that were released.
+
+    The last-seen time is written at most every `TOUCH_EVERY` (unless `force`): it only has to
+    be good to minutes (release after absence, "online"), and most requests then write nothing."""
     if p.state != m.TIMED_OUT:
+        if force or now - p.last_seen_at >= TOUCH_EVERY:
+            p.last_seen_at = now
         return
+    p.last_seen_at = now
     from app.services import assignment
 
     plays = list(p.plays)

@@ -147,3 +147,38 @@ def set_open(db: Session, study_id: str, is_open: bool, now: datetime) -> m.Stud
                          f"first serves it)")
     row.is_open, row.updated_at = is_open, now
     return row
+
+
+def events_of(db: Session, p: m.Participant) -> list[m.Event]:
+    return list(db.scalars(select(m.Event).where(m.Event.participant_id == p.id).order_by(m.Event.id)))
+
+
+def delete_preview(db: Session, p: m.Participant) -> dict[str, int]:
+    """What deleting `p` would remove (the confirmation page)."""
+    n_events = db.scalar(select(func.count()).select_from(m.Event).where(m.Event.participant_id == p.id))
+    return {"plays": len(p.plays), "moves": sum(len(x.moves) for x in p.plays), "events": n_events}
+
+
+def finished_human_plays(db: Session, study: LoadedStudy, difficulty: str = "", outcome: str = "",
+                         participant: str = "", practice: bool = False) -> list[m.Play]:
+    """The humans' finished games of the study, filtered as the games page asks."""
+    q = (select(m.Play).join(m.Participant, m.Play.participant_id == m.Participant.id)
+         .where(m.Play.study_id == study.id, m.Play.actor_kind == m.HUMAN, m.Play.status == m.DONE)
+         .order_by(m.Play.id))
+    if not practice:
+        q = q.where(m.Play.practice.is_(False))
+    if outcome:
+        q = q.where(m.Play.outcome == outcome)
+    if participant:
+        q = q.where(m.Play.actor == participant)
+    return [x for x in db.scalars(q) if not difficulty.isdigit() or x.game.difficulty == int(difficulty)]
+
+
+def participant_ids(db: Session, study: LoadedStudy) -> list[str]:
+    return list(db.scalars(select(m.Participant.external_id).where(m.Participant.study_id == study.id)
+                           .order_by(m.Participant.external_id)))
+
+
+def human_play(db: Session, study: LoadedStudy, play_id: int) -> m.Play | None:
+    p = db.get(m.Play, play_id)
+    return p if p is not None and p.study_id == study.id and p.actor_kind == m.HUMAN else None

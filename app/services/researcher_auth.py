@@ -15,12 +15,10 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
-import time
-from collections import defaultdict, deque
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 
-from sqlalchemy import delete, select
+from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from app import models as m
@@ -89,24 +87,42 @@ def reset_password(db: Session, username: str, now: datetime, password: str | No
     return password
 
 
-class FailedLogins:
-    """Slows down password guessing: a client with too many recent failures must wait."""
+class LoginThrottle:
+    """Slows down password guessing, with its counts in the database (shared by every worker).
 
-    def __init__(self, limit: int = MAX_FAILURES, window_s: float = FAILURE_WINDOW_S):
-        self.limit, self.window_s = limit, window_s
-        self._fails: dict[str, deque] = defaultdict(deque)
+    A client address with `per_client` recent failures must wait; so must the account after
+    `per_account` failures from all addresses together (so rotating addresses does not help a
+    guesser), but the client that last logged in successfully is exempt from the account limit,
+    so a flood from elsewhere cannot lock the researcher out of their own browser. The client
+    address is the TCP peer unless the server was told which proxies to trust (settings)."""
 
-    def blocked(self, client: str) -> bool:
-        q = self._fails[client]
-        while q and time.monotonic() - q[0] > self.window_s:
-            q.popleft()
-        return len(q) >= self.limit
+    def __init__(self, per_client: int = MAX_FAILURES, per_account: int = 10 * MAX_FAILURES,
+                 window_s: float = FAILURE_WINDOW_S):
+        self.per_client, self.per_account, self.window_s = per_client, per_account, window_s
 
-    def failed(self, client: str) -> None:
-        self._fails[client].append(time.monotonic())
+    def blocked(self, db: Session, username: str, client: str, now: datetime) -> str | None:
+        since = now - timedelta(seconds=self.window_s)
+        fails = select(func.count()).select_from(m.LoginAttempt).where(m.LoginAttempt.at >= since,
+                                                                       m.LoginAttempt.ok.is_(False))
+        if db.scalar(fails.where(m.LoginAttempt.client == client)) >= self.per_client:
+            return "client"
+        trusted = db.scalar(select(m.LoginAttempt.client).where(m.LoginAttempt.username == username,
+                                                                m.LoginAttempt.ok.is_(True)))
+        if trusted == client:
+            return None
+        if db.scalar(fails.where(m.LoginAttempt.username == username)) >= self.per_account:
+            return "account"
+        return None
 
-    def succeeded(self, client: str) -> None:
-        self._fails.pop(client, None)
+    def failed(self, db: Session, username: str, client: str, now: datetime) -> None:
+        db.execute(delete(m.LoginAttempt).where(m.LoginAttempt.ok.is_(False),
+                                                m.LoginAttempt.at < now - timedelta(seconds=self.window_s)))
+        db.add(m.LoginAttempt(username=username[:64], client=client[:64], ok=False, at=now))
+
+    def succeeded(self, db: Session, username: str, client: str, now: datetime) -> None:
+        db.execute(delete(m.LoginAttempt).where(
+            (m.LoginAttempt.client == client) | ((m.LoginAttempt.username == username) & m.LoginAttempt.ok)))
+        db.add(m.LoginAttempt(username=username[:64], client=client[:64], ok=True, at=now))
 
 
 def login(db: Session, creds: Credentials, settings: Settings, username: str, password: str,
@@ -140,6 +156,16 @@ def session_for(db: Session, settings: Settings, secret: str | None, now: dateti
         return None
     s.last_seen_at = now
     return s
+
+
+def live_session(database, settings: Settings, secret: str | None, now: datetime) -> bool:
+    """Whether `secret` names a live researcher session (read-only: the body limit's check)."""
+    if not secret or len(secret) > 100:
+        return False
+    with database.read() as db:
+        s = db.get(m.ResearcherSession, sha256(secret))
+        return s is not None and now < s.expires_at and \
+            now - s.last_seen_at <= timedelta(minutes=settings.researcher_idle_minutes)
 
 
 def logout(db: Session, secret: str | None) -> None:

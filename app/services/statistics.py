@@ -271,7 +271,8 @@ def markdown(rep: dict) -> str:
              f"{_n(ex.get('practice_games', 0), 'practice game')}).", "",
              "Success % with its Wilson 95% interval and a bootstrap 95% interval that resamples participants "
              f"({bs['resamples']} resamples, seed {bs['seed']}, percentile method); step ratio over successful games "
-             "only (moves / Chebyshev distance); steps over all games; residual distance (final cell to goal) over "
+             "only (Chebyshev distance / moves, in (0, 1], 1 = a shortest path); steps (moves) over all games; "
+             "residual distance (final cell to goal) over "
              "failed games only; ms / action is the human's reaction time or the agent's time to choose; s / game the "
              "time a game took. Agents are scored on the games the humans played, each human game paired with the "
              "agent's game of the same key.", "",

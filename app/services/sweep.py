@@ -7,9 +7,10 @@ from datetime import datetime
 from typing import Callable
 
 from sqlalchemy import select
-from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.orm import Session
 
 from app import models as m
+from app.db import Database
 from app.services import assignment, games
 from app.services.studies import LoadedStudy
 
@@ -25,8 +26,6 @@ def run(db: Session, studies: dict[str, LoadedStudy], now: datetime) -> dict[str
     return {"games_timed_out": expired, "participants_timed_out": released}
 
 
-def run_committed(sessions: sessionmaker, studies: dict[str, LoadedStudy], clock: Callable[[], datetime]):
-    with sessions() as db:
-        out = run(db, studies, clock())
-        db.commit()
-        return out
+def run_committed(database: Database, studies: dict[str, LoadedStudy], clock: Callable[[], datetime]):
+    with database.write() as db:
+        return run(db, studies, clock())

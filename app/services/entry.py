@@ -1,0 +1,149 @@
+"""The participant's pages as use cases: the entry link, consent, resuming in another browser,
+withdrawal, and which page a participant belongs on. Each function is one transaction.
+
+Resuming: a participant id in a link is not a secret (Prolific ids are seen by others), so a
+known id never takes over a session by itself. The browser that holds the study's cookie goes
+on; another browser must give the participant's resume code (shown on the study pages, and
+re-issued by the researcher for someone who lost it). The completion code is shown only to the
+browser holding the cookie.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import datetime
+from typing import Mapping
+
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from app import models as m
+from app.db import Database
+from app.services import participants as pp
+from app.services.studies import LoadedStudy
+
+
+@dataclass
+class Outcome:
+    """What a page shows: redirect to `url` (setting `cookie` if given), or render `page`."""
+
+    url: str | None = None
+    cookie: str | None = None
+    page: str | None = None            # consent | closed | declined | resume | invalid
+    text: str = ""
+    title: str = ""
+    identity: dict | None = None
+    participant: m.Participant | None = None
+    status: int = 200
+
+
+def _invalid(e) -> Outcome:
+    return Outcome(page="invalid", title="This link is not valid", status=400,
+                   text=f"{e}. Please use the link you were given.")
+
+
+def where_next(s: LoadedStudy, p: m.Participant) -> str:
+    if p.state == m.FINISHED:
+        return f"/s/{s.id}/done"
+    if p.state == m.WITHDRAWN:
+        return f"/s/{s.id}/withdrawn"
+    if p.state == m.CONSENTED:
+        return f"/s/{s.id}/instructions"
+    return f"/s/{s.id}/play"
+
+
+def _current(db: Session, s: LoadedStudy, cookies: Mapping[str, str], now: datetime) -> m.Participant | None:
+    p = pp.by_cookie(db, s.id, cookies.get(pp.cookie_name(s.id)))
+    if p is not None:
+        pp.touch(db, s, p, now)
+    return p
+
+
+def _is_closed(db: Session, s: LoadedStudy) -> bool:
+    row = db.get(m.Study, s.id)
+    return row is not None and not row.is_open
+
+
+def entry(database: Database, s: LoadedStudy, cookies, params, now: datetime) -> Outcome:
+    try:
+        who = pp.identity_from(params)
+    except ValueError as e:
+        return _invalid(e)
+    with database.write() as db:
+        p = _current(db, s, cookies, now)
+        if p is not None and (who.external_id is None or who.external_id == p.external_id):
+            return Outcome(url=where_next(s, p))
+        if who.external_id is not None and pp.by_external_id(db, s.id, who.external_id) is not None:
+            return Outcome(page="resume", identity=who.form_fields())
+        if _is_closed(db, s):
+            return Outcome(page="closed")
+        return Outcome(page="consent", identity=who.form_fields())
+
+
+def consent(database: Database, s: LoadedStudy, cookies, form, now: datetime, user_agent: str | None) -> Outcome:
+    decision = form.get("decision")
+    if decision not in ("accept", "decline"):
+        return Outcome(page="invalid", title="Please choose", status=400,
+                       text="Please go back and choose whether you agree to take part.")
+    if decision == "decline":
+        with database.write() as db:
+            pp.refuse(db, s, now)
+        return Outcome(page="declined")
+    try:
+        who = pp.identity_from(form)
+    except ValueError as e:
+        return _invalid(e)
+    try:
+        with database.write() as db:
+            p = _current(db, s, cookies, now)
+            if p is not None and (who.external_id is None or who.external_id == p.external_id):
+                return Outcome(url=where_next(s, p))             # this browser has joined already
+            if who.external_id is not None and pp.by_external_id(db, s.id, who.external_id) is not None:
+                return Outcome(page="resume", identity=who.form_fields())
+            if _is_closed(db, s):
+                return Outcome(page="closed")
+            p, secret, _ = pp.consent(db, s, who, now, user_agent)
+            return Outcome(url=where_next(s, p), cookie=secret)
+    except IntegrityError:      # the same id consented at this moment in another request (PostgreSQL)
+        return Outcome(page="resume", identity=who.form_fields())
+
+
+def resume(database: Database, s: LoadedStudy, form, now: datetime) -> Outcome:
+    """Another browser for a known id: the resume code moves the session here."""
+    try:
+        who = pp.identity_from(form)
+    except ValueError as e:
+        return _invalid(e)
+    if who.external_id is None:
+        return _invalid("the link names no participant")
+    with database.write() as db:
+        p = pp.by_external_id(db, s.id, who.external_id)
+        if p is None:
+            return Outcome(page="consent", identity=who.form_fields())
+        secret = pp.resume_with_code(db, s, p, str(form.get("resume_code", "")), now)
+        if secret is None:
+            return Outcome(page="resume", identity=who.form_fields(), status=403,
+                           text="That resume code is not right. Please check it and try again.")
+        return Outcome(url=where_next(s, p), cookie=secret)
+
+
+def page(database: Database, s: LoadedStudy, cookies, now: datetime, want: str | None = None) -> Outcome:
+    """A page of the study for the participant of this browser (`want`: the state it needs)."""
+    with database.write() as db:
+        p = _current(db, s, cookies, now)
+        if p is None:
+            return Outcome(url=f"/s/{s.id}")
+        if want is not None and p.state != want:
+            return Outcome(url=where_next(s, p) if want != m.WITHDRAWN else f"/s/{s.id}")
+        if want is None and p.state in (m.FINISHED, m.WITHDRAWN):
+            return Outcome(url=where_next(s, p))
+        return Outcome(participant=p)
+
+
+def withdraw(database: Database, s: LoadedStudy, cookies, now: datetime) -> Outcome:
+    with database.write() as db:
+        p = _current(db, s, cookies, now)
+        if p is None:
+            return Outcome(url=f"/s/{s.id}")
+        pp.withdraw(db, p, now)
+        return Outcome(url=where_next(s, p))

@@ -1,0 +1,157 @@
+"""The participant's game API as use cases: each function is one transaction, opened and ended
+inside the call (app/db.py, `Database`), so the routes only parse and hand on.
+
+Who is asking comes from the study's cookie (`cookies`: the request's cookies): a game token
+answers only to the browser of the participant it belongs to.
+"""
+
+from __future__ import annotations
+
+import hmac
+from datetime import datetime
+from typing import Any, Mapping
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session, joinedload, selectinload
+
+from app import models as m
+from app.db import Database
+from app.errors import ApiError, not_found
+from app.services import games, progress
+from app.services import participants as pp
+from app.services.studies import LoadedStudy
+
+MAX_TOKEN = 64
+
+
+def participant(db: Session, s: LoadedStudy, cookies: Mapping[str, str]) -> m.Participant:
+    p = pp.by_cookie(db, s.id, cookies.get(pp.cookie_name(s.id)))
+    if p is None:
+        raise ApiError(401, "no_session", f"no participant session for study {s.id!r} in this browser; "
+                                          f"open the study link again")
+    return p
+
+
+def own_play(db: Session, studies: Mapping[str, LoadedStudy], token: str,
+             cookies: Mapping[str, str]) -> tuple[m.Play, LoadedStudy, m.Participant]:
+    """The game named by `token`, if it belongs to the participant of this browser."""
+    # the game and its moves come with the play: a move needs both (one query each, not lazy loads).
+    # FOR UPDATE: on PostgreSQL two tabs' moves on one game run one after the other (SQLite's
+    # write transactions already do).
+    play = db.scalar(select(m.Play).where(m.Play.token == token).with_for_update(of=m.Play)
+                     .options(joinedload(m.Play.game, innerjoin=True), selectinload(m.Play.moves))) \
+        if len(token) <= MAX_TOKEN else None
+    if play is None or play.study_id not in studies:
+        raise not_found("no such game")
+    s = studies[play.study_id]
+    p = pp.by_cookie(db, s.id, cookies.get(pp.cookie_name(s.id)))
+    if p is None:
+        raise ApiError(401, "no_session", "no participant session in this browser; open the study link again")
+    if play.participant_id != p.id:
+        raise ApiError(403, "not_your_game", "this game belongs to another participant")
+    return play, s, p
+
+
+# -- the participant's session ----------------------------------------------------------------------
+
+def session_view(database: Database, s: LoadedStudy, cookies, now: datetime) -> dict[str, Any]:
+    with database.write() as db:
+        p = participant(db, s, cookies)
+        pp.touch(db, s, p, now)
+        return progress.session_view(db, s, p, now)
+
+
+def new_practice(database: Database, s: LoadedStudy, cookies, now: datetime) -> dict[str, Any]:
+    with database.write() as db:
+        p = participant(db, s, cookies)
+        pp.touch(db, s, p, now)
+        play = progress.begin_practice(db, s, p, now)
+        return progress.game_view(db, s, p, play, now)
+
+
+def begin_scored(database: Database, s: LoadedStudy, cookies, now: datetime) -> dict[str, Any]:
+    with database.write() as db:
+        p = participant(db, s, cookies)
+        pp.touch(db, s, p, now)
+        progress.begin_scored(db, s, p, now)
+        return progress.session_view(db, s, p, now)
+
+
+def page_event(database: Database, s: LoadedStudy, cookies, kind: str, game: str | None,
+               client_ms: float | None, detail: dict | None, now: datetime) -> None:
+    with database.write() as db:
+        p = participant(db, s, cookies)
+        pp.touch(db, s, p, now)
+        play = None
+        if game is not None:
+            play = db.scalar(select(m.Play).where(m.Play.token == game))
+            if play is None or play.participant_id != p.id:
+                raise not_found("no such game for this participant")
+        pp.log(db, p, kind, now, play=play, client_ms=client_ms, detail=detail)
+
+
+def ping(database: Database, s: LoadedStudy, cookies, now: datetime) -> None:
+    with database.write() as db:
+        pp.touch(db, s, participant(db, s, cookies), now, force=True)
+
+
+# -- one game -------------------------------------------------------------------------------------
+
+def game_state(database: Database, studies, token: str, cookies, now: datetime) -> dict[str, Any]:
+    """The game as the browser may see it (ending it first if its deadline has passed)."""
+    with database.write() as db:
+        play, s, p = own_play(db, studies, token, cookies)
+        pp.touch(db, s, p, now)
+        games.expire_if_due(db, play, s.grid, now)
+        return progress.game_view(db, s, p, play, now)
+
+
+def start(database: Database, studies, token: str, cookies, now: datetime) -> dict[str, Any]:
+    with database.write() as db:
+        play, s, p = own_play(db, studies, token, cookies)
+        pp.touch(db, s, p, now)
+        pp.require_active(p)
+        if play.status == m.ASSIGNED and progress.current(db, s, p, now) is not play:
+            raise ApiError(409, "not_next", "this is not the game to play now; reload the page")
+        games.start(db, play, s.grid, now)
+        return progress.game_view(db, s, p, play, now)
+
+
+def move(database: Database, studies, token: str, cookies, step: int, action: int, reaction_ms: float | None,
+         now: datetime) -> dict[str, Any]:
+    """One move, committed before the answer. A move after the deadline is refused, and the
+    refusal itself is kept: the game ends as timed out and the late move is logged."""
+    refused: ApiError | None = None
+    with database.write() as db:
+        play, s, p = own_play(db, studies, token, cookies)
+        pp.touch(db, s, p, now)
+        try:
+            res = games.move(db, play, s.grid, step, action, reaction_ms, now)
+        except ApiError as e:
+            if e.code != "time_up":
+                raise
+            refused = e          # leave the block normally: what the refusal changed is committed
+        else:
+            return {**progress.game_view(db, s, p, play, now), "repeated": res.repeated}
+    raise refused
+
+
+def patch_png(database: Database, studies, token: str, cookies) -> bytes:
+    """A patch the participant has been shown. The most frequent request of a study (one per
+    move), so one read-only query answers who may see it; the image is cut outside it."""
+    if len(token) > MAX_TOKEN:
+        raise not_found("no such image")
+    with database.read() as db:
+        row = db.execute(
+            select(m.PatchToken.row, m.PatchToken.col, m.Game.area_id, m.Play.study_id, m.Participant.cookie_hash)
+            .join(m.Play, m.Play.id == m.PatchToken.play_id).join(m.Game, m.Game.key == m.Play.game_key)
+            .join(m.Participant, m.Participant.id == m.Play.participant_id)
+            .where(m.PatchToken.token == token)).first()
+    if row is None or row.study_id not in studies:
+        raise not_found("no such image")
+    secret = cookies.get(pp.cookie_name(row.study_id))
+    if not secret or len(secret) > 100:
+        raise ApiError(401, "no_session", "no participant session in this browser; open the study link again")
+    if not hmac.compare_digest(pp.hash_secret(secret), row.cookie_hash):
+        raise ApiError(403, "not_your_game", "this game belongs to another participant")
+    return studies[row.study_id].images.png(row.area_id, (row.row, row.col))

@@ -1,0 +1,260 @@
+"""A study launch over real HTTP: N simulated participants arrive within a few seconds and play
+the whole study (entry link, consent, instructions, a practice game, every scored game, the end
+page), as a browser would (each move followed by the new patch image), paced like people or
+flat out. Prints JSON: per-endpoint p50/p95/p99, errors, moves acknowledged vs stored, load.
+
+    python benchmarks/web_load.py [--participants 200] [--arrival-s 10] [--pace 0.5 2.0 | --flat-out]
+                                  [--games 12] [--db URL] [--workers N] [--agent-worker] [--max-s 600]
+
+It starts `airloc serve` itself (on 127.0.0.1 only, a temporary database and a small generated
+dataset) unless --url names a server already running on this machine. Bounded: every
+participant stops at --max-s, and the run ends when the last one has.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import random
+import re
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+STUDY = "load"
+
+
+def pct(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    return round(xs[min(len(xs) - 1, int(q * len(xs)))] * 1000, 1)
+
+
+def endpoint(method: str, path: str) -> str:
+    path = re.sub(r"/api/games/[^/]+", "/api/games/{token}", path)
+    path = re.sub(r"/api/img/[^/?]+", "/api/img/{token}", path)
+    return f"{method} {path.split('?')[0]}"
+
+
+class Stats:
+    def __init__(self):
+        self.lat: dict[str, list[float]] = defaultdict(list)
+        self.errors: dict[str, int] = defaultdict(int)
+        self.error_samples: list[str] = []
+        self.moves_acked = 0
+        self.participants_done = 0
+        self.participants_stopped = 0
+
+    def error(self, what: str) -> None:
+        self.errors[what] += 1
+        if len(self.error_samples) < 20:
+            self.error_samples.append(what)
+
+
+async def call(c: httpx.AsyncClient, st: Stats, method: str, path: str, ok=(200, 204, 303), **kw):
+    name = endpoint(method, path)
+    t0 = time.perf_counter()
+    try:
+        r = await c.request(method, path, **kw)
+    except httpx.HTTPError as e:
+        st.lat[name].append(time.perf_counter() - t0)
+        st.error(f"{name}: {type(e).__name__}")
+        return None
+    st.lat[name].append(time.perf_counter() - t0)
+    if r.status_code not in ok:
+        st.error(f"{name}: {r.status_code} {r.text[:120]}")
+        return None
+    return r
+
+
+async def play_game(c, st: Stats, g: dict, pace, deadline: float, rng: random.Random) -> bool:
+    r = await call(c, st, "POST", f"/api/games/{g['game']}/start", json={})
+    if r is None:
+        return False
+    g = r.json()
+    for path in (g["goal_image"], g["current_image"]):
+        await call(c, st, "GET", path)
+    while g["status"] == "playing":
+        if time.monotonic() > deadline:
+            return False
+        if pace:
+            await asyncio.sleep(rng.uniform(*pace))
+        body = {"step": g["moves_made"], "action": rng.randrange(8), "reaction_ms": 900}
+        r = await call(c, st, "POST", f"/api/games/{g['game']}/moves", ok=(200, 409), json=body)
+        if r is None:
+            return False
+        if r.status_code == 409:       # time up (slow pacing): the game is over
+            st.error(f"POST /api/games/{{token}}/moves: 409 {r.json().get('error')}")
+            return True
+        g = r.json()
+        st.moves_acked += not g.get("repeated")
+        await call(c, st, "GET", g["current_image"])
+    return True
+
+
+async def participant(base: str, i: int, st: Stats, args, start_at: float, deadline: float) -> None:
+    rng = random.Random(i)
+    await asyncio.sleep(max(0.0, start_at - time.monotonic()))
+    pace = None if args.flat_out else tuple(args.pace)
+    async with httpx.AsyncClient(base_url=base, timeout=args.timeout_s, follow_redirects=False) as c:
+        who = f"load-{i:04d}"
+        if await call(c, st, "GET", f"/s/{STUDY}?participant={who}", ok=(200,)) is None:
+            return
+        if await call(c, st, "POST", f"/s/{STUDY}/consent",
+                      data={"decision": "accept", "participant": who}, ok=(303,)) is None:
+            return
+        await call(c, st, "GET", f"/s/{STUDY}/instructions", ok=(200,))
+        await call(c, st, "GET", f"/s/{STUDY}/play", ok=(200,))
+        r = await call(c, st, "POST", f"/api/s/{STUDY}/practice", json={})
+        if r is None or not await play_game(c, st, r.json(), pace, deadline, rng):
+            st.participants_stopped += 1
+            return
+        r = await call(c, st, "POST", f"/api/s/{STUDY}/scored", json={})
+        while r is not None and r.json().get("current"):
+            if not await play_game(c, st, r.json()["current"], pace, deadline, rng):
+                st.participants_stopped += 1
+                return
+            r = await call(c, st, "GET", f"/api/s/{STUDY}/session")
+        if r is not None and r.json()["state"] == "finished":
+            await call(c, st, "GET", f"/s/{STUDY}/done", ok=(200,))
+            st.participants_done += 1
+        else:
+            st.participants_stopped += 1
+
+
+def start_server(args, tmp: Path) -> tuple[subprocess.Popen, str, str]:
+    from app.testing import build_test_dataset, free_port, study_toml
+
+    ds = build_test_dataset(tmp / "data", sizes=((1520, 1010),) * 6, fractions=(0.34, 0.33, 0.33))
+    per = {d: args.games // 4 + (d <= args.games % 4) for d in (1, 2, 3, 4)}
+    study = tmp / "load.toml"
+    study.write_text(study_toml(ds.path, STUDY, per_difficulty=per, time_limit_s=600))
+    db = args.db or f"sqlite:///{tmp / 'load.sqlite'}"
+    port = free_port()
+    cmd = [sys.executable, "-m", "app.cli", "serve", "--study", str(study), "--db", db, "--host", "127.0.0.1",
+           "--port", str(port), "--log-level", "warning"]
+    if args.workers > 1:
+        cmd += ["--workers", str(args.workers)]
+    if args.agent_worker:
+        cmd += ["--no-agent-thread"]
+    env = {**os.environ, "AIRLOC_RESEARCHER_PASSWORD": "load test password"}
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    base = f"http://127.0.0.1:{port}"
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 60:
+        try:
+            if httpx.get(base + f"/s/{STUDY}", timeout=2).status_code == 200:
+                return proc, base, db
+        except httpx.HTTPError:
+            pass
+        if proc.poll() is not None:
+            raise RuntimeError(f"the server did not start: {proc.stderr.read()[-2000:]}")
+        time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("the server did not answer within 60 s")
+
+
+def stored_moves(db: str) -> int:
+    from sqlalchemy import create_engine, text
+
+    eng = create_engine(db)
+    with eng.connect() as conn:
+        n = conn.execute(text("SELECT count(*) FROM moves JOIN plays ON plays.id = moves.play_id "
+                              "WHERE plays.actor_kind = 'human'")).scalar()
+    eng.dispose()
+    return int(n)
+
+
+async def run(args, base: str) -> tuple[Stats, float]:
+    st = Stats()
+    t0 = time.monotonic()
+    deadline = t0 + args.max_s
+    tasks = [participant(base, i, st, args, t0 + args.arrival_s * i / max(1, args.participants - 1), deadline)
+             for i in range(args.participants)]
+    await asyncio.gather(*tasks)
+    return st, time.monotonic() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--participants", type=int, default=200)
+    ap.add_argument("--arrival-s", type=float, default=10.0, help="all participants arrive within this time")
+    ap.add_argument("--pace", type=float, nargs=2, default=(0.5, 2.0), metavar=("MIN_S", "MAX_S"))
+    ap.add_argument("--flat-out", action="store_true", help="no pause between moves")
+    ap.add_argument("--games", type=int, default=12, help="scored games per participant")
+    ap.add_argument("--db", help="database URL for the server (default: a temporary SQLite file)")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--agent-worker", action="store_true", help="agents in a separate `airloc worker`")
+    ap.add_argument("--url", help="an already running server on this machine (then --db names its database)")
+    ap.add_argument("--max-s", type=float, default=600.0, help="hard bound on the whole run")
+    ap.add_argument("--timeout-s", type=float, default=30.0, help="per request")
+    args = ap.parse_args()
+    if args.participants > 2000:
+        ap.error("at most 2000 participants")
+    if args.url and not re.match(r"^https?://(127\.\d+\.\d+\.\d+|localhost|\[::1\])(:\d+)?$", args.url):
+        ap.error("--url must be a server on this machine (127.0.0.0/8, localhost or [::1])")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        proc = worker = None
+        if args.url:
+            base, db = args.url, args.db
+        else:
+            proc, base, db = start_server(args, Path(tmp))
+            if args.agent_worker:
+                worker = subprocess.Popen([sys.executable, "-m", "app.cli", "worker", "--db", db],
+                                          cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        load_before = os.getloadavg()
+        try:
+            st, wall = asyncio.run(run(args, base))
+            load_after = os.getloadavg()
+            t = time.perf_counter()
+            try:        # is the server still answering once the participants have gone?
+                r = httpx.get(base + "/researcher/login", timeout=30)
+                researcher_ms = round((time.perf_counter() - t) * 1000, 1) if r.status_code == 200 else None
+            except httpx.HTTPError:
+                researcher_ms = None
+        finally:
+            for p in (worker, proc):
+                if p is not None:
+                    p.send_signal(signal.SIGTERM)
+            stopped = []
+            for p in (worker, proc):
+                if p is not None:
+                    try:
+                        p.wait(20)
+                        stopped.append(True)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
+                        stopped.append(False)
+        stored = stored_moves(db) if db else None
+    out = {
+        "participants": args.participants, "arrival_s": args.arrival_s,
+        "pace_s": None if args.flat_out else list(args.pace), "scored_games": args.games,
+        "db": (db or "").split(":")[0], "workers": args.workers, "wall_s": round(wall, 1),
+        "finished": st.participants_done, "stopped": st.participants_stopped,
+        "errors": sum(st.errors.values()), "error_kinds": dict(st.errors), "error_samples": st.error_samples,
+        "moves_acknowledged": st.moves_acked, "moves_stored": stored,
+        "endpoints": {k: {"n": len(v), "p50_ms": pct(v, 0.5), "p95_ms": pct(v, 0.95), "p99_ms": pct(v, 0.99),
+                          "max_ms": round(max(v) * 1000, 1)} for k, v in sorted(st.lat.items())},
+        "requests_per_s": round(sum(len(v) for v in st.lat.values()) / wall, 1),
+        "researcher_page_after_ms": researcher_ms,
+        "sigterm_stopped_server": all(stopped) if stopped else None,
+        "loadavg_before": [round(x, 2) for x in load_before], "loadavg_after": [round(x, 2) for x in load_after],
+        "cpus": os.cpu_count(),
+    }
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
