@@ -66,6 +66,10 @@ def cmd_info(a: argparse.Namespace) -> int:
         print(f"  made by: {m['command']}")
     if m.get("copied"):
         print(f"  copied from: {m['copied']}")
+    if isinstance(m.get("preset"), dict):
+        from model.train.presets import describe
+
+        print(f"  preset: {describe(m['preset'])}")
     # the validation numbers of the step kept, without the per-difficulty ones (val_success_d1 ...)
     scores = {k: v for k, v in m.items()
               if k.startswith("val_") and isinstance(v, (int, float)) and not re.search(r"_d\d$", k)}

@@ -2,8 +2,11 @@
 
 It sees the start patch and the goal patch once, scores every offset between two cells of the
 grid (80 for 5x5; model/train/global_offsets.py trains it), and jumps to the best-scoring
-offset that lands inside the grid from its start cell (it knows the grid, as every agent knows
-its own position). One move: success if that cell is the goal.
+offset. Which offsets it may choose from is its checkpoint's `jumps` setting: "inside" (the
+product's default) only those that land inside the grid from its start cell (it knows the grid,
+as every agent knows its own position); "all" (the text's Global, `airloc train global --jumps
+all` or `--preset thesis`) every one of the 80, so from most cells most jumps leave the area and
+fail. One move: success if that cell is the goal.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ class GlobalAgent(Agent):
                              f"{len(self.offsets)} outputs, this one {cfg.net.n_out}")
         self.off_area_fill = tuple(cfg.off_area_fill)
         self.needs_masks = cfg.seg == "gt"
+        self.jumps = cfg.jumps
 
     @classmethod
     def from_checkpoint(cls, path, name: str | None = None) -> "GlobalAgent":
@@ -38,15 +42,19 @@ class GlobalAgent(Agent):
 
     @torch.no_grad()
     def offset_probs(self, obs: Observation) -> np.ndarray:
-        """float64 [n offsets]: the distribution over offsets that land inside the grid."""
+        """float64 [n offsets]: the distribution over the offsets it may jump to (with jumps
+        "inside", those that land inside the grid; with "all", every offset)."""
         t = lambda a: torch.from_numpy(np.ascontiguousarray(a))[None]  # noqa: E731
         cm = t(obs.patch_mask) if self.needs_masks else None
         gm = t(obs.goal_mask) if self.needs_masks else None
         _, logits = self.net(self.cfg.prepare(t(obs.patch), cm), self.cfg.prepare(t(obs.goal), gm))
-        r, c = obs.position
-        inside = torch.tensor([0 <= r + dr < self.cfg.grid_rows and 0 <= c + dc < self.cfg.grid_cols
-                               for dr, dc in self.offsets])
-        return torch.softmax(logits[0].double().masked_fill(~inside, float("-inf")), -1).numpy()
+        scores = logits[0].double()
+        if self.jumps == "inside":
+            r, c = obs.position
+            inside = torch.tensor([0 <= r + dr < self.cfg.grid_rows and 0 <= c + dc < self.cfg.grid_cols
+                                   for dr, dc in self.offsets])
+            scores = scores.masked_fill(~inside, float("-inf"))
+        return torch.softmax(scores, -1).numpy()
 
     def jump(self, obs: Observation) -> Cell:
         dr, dc = self.offsets[int(np.argmax(self.offset_probs(obs)))]
@@ -57,4 +65,4 @@ class GlobalAgent(Agent):
                                   f"it has no distribution over the 8 moves")
 
     def describe(self) -> dict:
-        return {"name": self.name, "kind": self.kind, "checkpoint": self.meta}
+        return {"name": self.name, "kind": self.kind, "jumps": self.jumps, "checkpoint": self.meta}

@@ -68,9 +68,13 @@ def difficulty_figure(report: dict, T: int, out: Path, agents: list[str] | None 
     ax.set_ylim(0, 103)
     ax.grid(alpha=0.3)
     cfg = report.get("config", {})
-    games = rows[0]["summary"]["by_difficulty"][str(ds[0])]["games"] // max(rows[0]["seeds"], 1)
+    # the counts of the first row (the humans in a study report), as they are: equal or not
+    by0 = rows[0]["summary"]["by_difficulty"]
+    counts = [by0[str(d)]["games"] // max(rows[0]["seeds"], 1) if str(d) in by0 else 0 for d in ds]
+    games = (f"{counts[0]} games per difficulty" if len(set(counts)) == 1
+             else "games per difficulty: " + ", ".join(f"d{d} {n}" for d, n in zip(ds, counts)))
     ax.set_title(f"Success per difficulty: {cfg.get('dataset', '?')} {cfg.get('split', '')} split, T = {T}\n"
-                 f"({games} games per difficulty; bars: Wilson 95% intervals)", fontsize=10)
+                 f"({games}; bars: Wilson 95% intervals)", fontsize=10)
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), frameon=False)
     return save(fig, out)
 

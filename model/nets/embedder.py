@@ -77,6 +77,9 @@ class PairEmbedder(nn.Module):
         return self.fuse(*self.stage1(current, goal))
 
 
+GLOBAL_JUMPS = ("inside", "all")
+
+
 @dataclass(frozen=True)
 class EmbedderModelConfig:
     """A trained pair network as its checkpoint holds it: the network and how patches are fed to it.
@@ -92,8 +95,14 @@ class EmbedderModelConfig:
     grid_rows: int = 5
     grid_cols: int = 5
     grid_gap: int = 4
+    # Kind "global" only: which of the offsets the Global agent may jump to. "inside": those that
+    # land inside the grid from its start cell (the product's default); "all": every one of the
+    # n_out offsets, most of which leave the area from most cells (the text's Global).
+    jumps: str = "inside"
 
     def __post_init__(self):
+        if self.jumps not in GLOBAL_JUMPS:
+            raise ValueError(f"unknown Global jump set {self.jumps!r}: choose {' or '.join(GLOBAL_JUMPS)}")
         if self.seg not in ("none", "gt"):
             raise ValueError(f"an embedder's segmentation channel is 'none' or 'gt', not {self.seg!r}")
         want = 4 if self.seg == "gt" else 3

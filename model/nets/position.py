@@ -1,7 +1,12 @@
 """Sinusoidal 2-D position encoding: half of the dimensions for the row, half for the column.
 
-For an axis index p and k = 0 .. dim/4 - 1: value 2k is sin(p * w_k) and 2k+1 is cos(p * w_k),
-with w_k = exp(-2 * rate * k). The product's default computes it directly on the cell index, so
+For an axis index p and k = 0 .. dim/4 - 1: value 2k is sin(p * w_k) and 2k+1 is cos(p * w_k).
+The frequencies w_k (`freq`):
+  "exp"   (default; the authors' released code): w_k = exp(-2 * rate * k), i.e. exp(-0.01 j) for
+          even column j of an axis's code;
+  "power" (the text's formula, 1/100^(2i/d)): w_k = base^(-2k / d) with base 100 and d = dim/2,
+          the width of one axis's code (128 of the 256 values).
+The product's default computes the code directly on the cell index, so
 off-grid positions (negative or past the edge) get their own codes. The original release
 instead looks up a fixed table (29 rows) with index trunc(pixel offset / patch size) and
 Python-style wrap-around for negative indices; both are options here.
@@ -14,14 +19,23 @@ from dataclasses import dataclass
 import torch
 
 
+FREQ_FORMS = ("exp", "power")
+
+
 @dataclass(frozen=True)
 class PositionConfig:
     dim: int = 256            # total: dim/2 for the row, dim/2 for the column
-    rate: float = 0.01        # even column j of a half uses frequency exp(-rate * j)
+    rate: float = 0.01        # freq "exp": even column j of a half uses frequency exp(-rate * j)
     index: str = "cell"       # "cell": p = row (col); "pixel_over_patch": p = trunc(row*stride / patch)
     table_rows: int | None = None   # None: compute directly; N: look up an N-row table, negatives wrap
     stride: int = 52
     patch: int = 48
+    freq: str = "exp"         # "exp": exp(-rate * j); "power": 1 / base^(2k / (dim/2)) (see the module docstring)
+    base: float = 100.0       # freq "power" only
+
+    def __post_init__(self):
+        if self.freq not in FREQ_FORMS:
+            raise ValueError(f"unknown position-encoding frequencies {self.freq!r}: choose {' or '.join(FREQ_FORMS)}")
 
 
 def axis_index(p: torch.Tensor, cfg: PositionConfig) -> torch.Tensor:
@@ -38,8 +52,18 @@ def axis_index(p: torch.Tensor, cfg: PositionConfig) -> torch.Tensor:
     return idx
 
 
-def encode_axis(idx: torch.Tensor, half: int, rate: float) -> torch.Tensor:
-    freq = torch.exp(torch.arange(0, half, 2, dtype=torch.float32) * -rate)
+def frequencies(half: int, rate: float = 0.01, freq: str = "exp", base: float = 100.0) -> torch.Tensor:
+    """[half / 2] float32: the angular frequency of each sin/cos pair of one axis's code."""
+    j = torch.arange(0, half, 2, dtype=torch.float32)     # the even columns 0, 2, ..., i.e. 2k
+    if freq == "exp":
+        return torch.exp(j * -rate)
+    if freq == "power":
+        return torch.pow(torch.tensor(float(base)), -j / half)
+    raise ValueError(f"unknown position-encoding frequencies {freq!r}: choose {' or '.join(FREQ_FORMS)}")
+
+
+def encode_axis(idx: torch.Tensor, half: int, rate: float, freq_form: str = "exp", base: float = 100.0) -> torch.Tensor:
+    freq = frequencies(half, rate, freq_form, base)
     ang = idx.float()[:, None] * freq[None]
     out = torch.empty(len(idx), half)
     out[:, 0::2] = torch.sin(ang)
@@ -50,5 +74,5 @@ def encode_axis(idx: torch.Tensor, half: int, rate: float) -> torch.Tensor:
 def encode(position: torch.Tensor, cfg: PositionConfig = PositionConfig()) -> torch.Tensor:
     """[B, 2] (row, col) -> [B, dim]."""
     half = cfg.dim // 2
-    return torch.cat([encode_axis(axis_index(position[:, 0], cfg), half, cfg.rate),
-                      encode_axis(axis_index(position[:, 1], cfg), half, cfg.rate)], 1)
+    return torch.cat([encode_axis(axis_index(position[:, 0], cfg), half, cfg.rate, cfg.freq, cfg.base),
+                      encode_axis(axis_index(position[:, 1], cfg), half, cfg.rate, cfg.freq, cfg.base)], 1)

@@ -16,8 +16,14 @@ and `add_arguments(parser, EmbedderArgs)` turns that into `dataset` (the first f
 default is positional, any later one a required option), `--seg {none,gt}` (choices from the
 Literal) and `--no-flips` (a bool that defaults to True is switched off by `--no-<name>`; one
 that defaults to False is switched on by `--<name>`). A field's `metadata={"flag": "--x"}`
-names its option where the rule would not (kept for flags older than this generator).
+names its option where the rule would not (kept for flags older than this generator). Every
+bool also takes the opposite flag (`--flips` beside `--no-flips`, `--no-fine-tune` beside
+`--fine-tune`), which sets the dataclass default back where a preset changed it.
 `from_namespace(EmbedderArgs, parsed)` builds the dataclass back.
+
+Options that are not given stay unset in the parsed namespace (not filled with the default), so
+`from_namespace` knows which flags were given: for an Args with a `preset` field, the values of
+the named preset (model/train/presets.py) come first, then every flag given explicitly.
 """
 
 from __future__ import annotations
@@ -46,8 +52,35 @@ def field_docs(cls) -> dict[str, str]:
     return docs
 
 
+class _Unset:
+    """The parsed value of an option that was not given (its default comes from the dataclass,
+    or from a preset)."""
+
+    def __repr__(self) -> str:
+        return "<not given>"
+
+
+UNSET = _Unset()
+
+
 def _option(name: str) -> str:
     return "--" + name.replace("_", "-")
+
+
+def opposite(flag: str) -> str:
+    """--no-x <-> --x."""
+    return "--" + flag[5:] if flag.startswith("--no-") else "--no-" + flag[2:]
+
+
+class _Switch(argparse.Action):
+    """A bool field's two flags: `values[flag]` is the value each one sets."""
+
+    def __init__(self, option_strings, dest, values: dict, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, **kwargs)
+        self.values = values
+
+    def __call__(self, parser, namespace, _values, option_string=None):
+        setattr(namespace, self.dest, self.values[option_string])
 
 
 def add_arguments(parser: argparse.ArgumentParser, cls) -> None:
@@ -64,9 +97,11 @@ def add_arguments(parser: argparse.ArgumentParser, cls) -> None:
             if required:
                 raise TypeError(f"{cls.__name__}.{f.name}: a flag needs a default")
             flag = flag or (f"--no-{f.name.replace('_', '-')}" if default else _option(f.name))
+            back = opposite(flag)
             help_ = help_.removeprefix(f"{flag}: ")     # a doc that starts by naming its flag
-            parser.add_argument(flag, dest=f.name, action="store_false" if default else "store_true",
-                                help=help_ or None)
+            help_ = f"{help_} ({back}: the default)" if help_ else f"{back}: the default"
+            parser.add_argument(flag, back, dest=f.name, action=_Switch, values={flag: not default, back: default},
+                                default=UNSET, help=help_)
             continue
         kwargs: dict = {"help": help_}
         if typing.get_origin(tp) is Literal:
@@ -83,14 +118,26 @@ def add_arguments(parser: argparse.ArgumentParser, cls) -> None:
         if required:
             kwargs["required"] = True
         else:
-            kwargs["default"] = default
+            kwargs["default"] = UNSET    # not given: the dataclass's (or the preset's) value
             if default not in ("", None):
                 shown = f"{default:g}" if isinstance(default, float) else default
                 kwargs["help"] = f"{help_} (default {shown})" if help_ else f"default {shown}"
         parser.add_argument(flag or _option(f.name), dest=f.name, **kwargs)
 
 
+def given(cls, ns: argparse.Namespace) -> dict:
+    """The fields of `cls` that the parsed command line gave explicitly."""
+    return {f.name: getattr(ns, f.name) for f in dataclasses.fields(cls)
+            if getattr(ns, f.name, UNSET) is not UNSET}
+
+
 def from_namespace(cls, ns: argparse.Namespace):
-    """The dataclass `cls` from parsed arguments (other attributes of `ns` are ignored)."""
-    return cls(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(cls)})
+    """The dataclass `cls` from parsed arguments (other attributes of `ns` are ignored): the
+    flags given, over the preset's values when `cls` has a `preset` field, over the defaults."""
+    explicit = given(cls, ns)
+    if any(f.name == "preset" for f in dataclasses.fields(cls)):
+        from model.train.presets import make_args
+
+        return make_args(cls, explicit)
+    return cls(**explicit)
 

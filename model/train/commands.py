@@ -49,6 +49,12 @@ def _finish(path) -> int:
     return 0
 
 
+def _deviations(a: argparse.Namespace) -> int:
+    from model.train import deviations
+
+    return deviations.run(a.out, check=a.check)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the embedder, the agent (REINFORCE), the Global classifier, the U-Net")
     tsub = p.add_subparsers(dest="train_cmd", required=True)
@@ -57,3 +63,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         add_arguments(t, getattr(importlib.import_module(module), args_class))
         _run_options(t)
         t.set_defaults(func=_train(module, args_class))
+    d = tsub.add_parser("deviations", help="the table of where the product's defaults differ from the text and "
+                                           "from the authors' code (docs/deviations.md), from the presets")
+    d.add_argument("--out", help="write it to this file (default: print it)")
+    d.add_argument("--check", action="store_true", help="with --out: only compare, exit 1 if the file differs")
+    d.set_defaults(func=_deviations)

@@ -93,9 +93,11 @@ def accuracy_on(net: PairEmbedder, cfg: EmbedderModelConfig, pairs, batch: int =
 def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weights: torch.Tensor | None,
                           validate: Callable[[PairEmbedder, EmbedderModelConfig, SplitData], dict],
                           resume: bool = False, overwrite: bool = False, progress: bool = True,
-                          init_from: str = "") -> Path:
+                          init_from: str = "", jumps: str = "inside", meta_extra: dict | None = None) -> Path:
     """The shared loop. Returns the path of the best checkpoint (by validation `val_acc`).
-    `init_from`: start from another pair network's weights (all but the output layer)."""
+    `init_from`: start from another pair network's weights (all but the output layer);
+    `jumps`: the Global agent's jump set, recorded in the config (kind "global" only);
+    `meta_extra`: more entries for the checkpoints' meta (the preset)."""
     torch.set_num_threads(args.threads)
     ds = PreparedDataset.open(resolve_dataset(args.dataset))
     train = load_split(ds, "train", with_masks=args.seg == "gt")
@@ -105,7 +107,7 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
     cfg = EmbedderModelConfig(net=EmbedderConfig(in_channels=4 if args.seg == "gt" else 3, patch=g.patch,
                                                  n_out=len(offsets)),
                               norm_mean=mean, norm_std=std, seg=args.seg,
-                              grid_rows=g.rows, grid_cols=g.cols, grid_gap=g.gap)
+                              grid_rows=g.rows, grid_cols=g.cols, grid_gap=g.gap, jumps=jumps)
     run_dir = Path(args.run) if args.run else default_run_dir(kind, ds.name, "seg" if args.seg == "gt" else "")
     run, state = Run.start(run_dir, args, resume=resume, overwrite=overwrite)
 
@@ -129,7 +131,7 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
         run.truncate_log(it)
 
     meta = {"dataset": ds.name, "dataset_hash": ds.hash, "split": "train", "command": command_line(),
-            "train_args": asdict(args), "run": str(run.path)}
+            "train_args": asdict(args), "run": str(run.path), **(meta_extra or {})}
 
     def save(name: str, extra: dict) -> Path:
         return checkpoint.save(run.path / name, kind, cfg, net.state_dict(), {**meta, **extra})

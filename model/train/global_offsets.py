@@ -7,7 +7,10 @@ random. Offsets are drawn as often as they occur between start and goal in the g
 (difficulty uniform, then a uniform pair), so the classifier's prior matches the task.
 It can start from the pretrained 8-way embedder's weights (--init-embedder), which it shares
 its architecture with. Validation: the Global agent's own success on the validation split's
-fixed games, i.e. the argmax over the offsets that land inside the grid from the start cell.
+fixed games, i.e. the argmax over the offsets it may jump to: those that land inside the grid
+from the start cell (--jumps inside, the default), or all 80 (--jumps all, the text's Global;
+--preset thesis). The jump set is recorded in the checkpoint's config, so the Global agent
+loaded from it plays the same way.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import torch
 from model.data.dataset import PreparedDataset
 from model.nets.embedder import EmbedderModelConfig, PairEmbedder, relative_offsets
 from model.paths import resolve_dataset
+from model.train import presets
 from model.train.data import SplitData, crop, game_offset_weights
 from model.train.embedder import train_pair_classifier
 
@@ -29,6 +33,12 @@ from model.train.embedder import train_pair_classifier
 class GlobalArgs:
     dataset: str
     """prepared dataset (folder, or name under datasets/); trains on its train split"""
+    preset: Literal["default", "thesis", "authors-code"] = "default"
+    """the defaults to start from: the product's, the text's, or the authors' released code's
+    (model/train/presets.py, docs/deviations.md); flags given explicitly win over it"""
+    jumps: Literal["inside", "all"] = "inside"
+    """the Global agent's choices: the offsets that land inside the grid from its start cell, or
+    all 80 (the text's Global)"""
     seg: Literal["none", "gt"] = "none"
     """gt: add the ground-truth building mask as a 4th input channel"""
     iters: int = 3000
@@ -102,8 +112,13 @@ def train(args: GlobalArgs, resume: bool = False, overwrite: bool = False, progr
         with torch.no_grad():
             _, logits = net(cfg.prepare(cur, cm), cfg.prepare(goal, gm))
         masked = logits.masked_fill(~inside_mask(offsets, start, g.rows, g.cols), float("-inf"))
-        return {"val_acc": float((masked.argmax(1) == label).float().mean()),
-                "val_acc_unmasked": float((logits.argmax(1) == label).float().mean())}
+        inside = float((masked.argmax(1) == label).float().mean())
+        unmasked = float((logits.argmax(1) == label).float().mean())
+        # val_acc, which chooses the checkpoint, is the agent's own success with its jump set
+        return {"val_acc": inside if args.jumps == "inside" else unmasked, "val_acc_unmasked": unmasked}
 
+    if args.jumps not in ("inside", "all"):
+        raise ValueError(f"unknown Global jump set {args.jumps!r}: choose inside or all")
     return train_pair_classifier(args, "global", offsets, weights, validate, resume, overwrite, progress,
-                                 init_from=args.init_embedder)
+                                 init_from=args.init_embedder, jumps=args.jumps,
+                                 meta_extra={"preset": presets.record(args)})

@@ -8,13 +8,18 @@ distance group, and take one Adam step on -sum(log pi(a_t | s_t) * normalised re
 Return normalisation (the thesis's variance reduction; our exact definition):
   G[b, t] = sum_{k >= t} gamma^(k - t) r[b, k] over the moves game b actually made (t < n_b).
   Group key of (b, t): with norm_group="initial" (default) the game's initial Chebyshev distance
-  d_b = chebyshev(start_b, goal_b); with "current", the distance from the cell where move t was
-  chosen to the goal (what the original research code does).
+  d_b = chebyshev(start_b, goal_b); with "current", the distance left: from the cell where move t
+  was chosen to the goal (what the text describes and the original research code does; with
+  norm_cap=6 distances of 6 and more share one group, as in that code).
   Within each group g of the batch: G'[b, t] = (G[b, t] - mean_g) / std_g, mean and population
   std over the group's moves; std_g = 0 (e.g. a group of one move) is replaced by 1.
 
 With a frozen embedder (the default) every embedding is looked up in a cache built once
-(model/train/cache.py); with --fine-tune the embedder runs live and is trained too.
+(model/train/cache.py); with --fine-tune the embedder runs live and is trained too (at
+--embedder-lr when given).
+
+--preset thesis | authors-code sets the text's or the released code's choices (model/train/presets.py,
+docs/deviations.md); every flag given explicitly wins over the preset.
 """
 
 from __future__ import annotations
@@ -38,6 +43,7 @@ from model.nets.position import PositionConfig
 from model.paths import resolve_dataset, runs_dir
 from model.rules import Grid
 from model.train.cache import CachedEmbedder, LiveEmbedder, cached_embeddings
+from model.train import presets
 from model.train.data import load_split
 from model.train.runs import Run, StopFlag, command_line, default_run_dir, step_lr
 
@@ -50,7 +56,10 @@ class ReinforceArgs:
     """pretrained embedder checkpoint, kind "embedder" (airloc train embedder)"""
     unet: str = ""
     """U-Net checkpoint, for --seg unet (airloc train unet)"""
-    reward: Literal["simple", "complex", "per_step"] = "simple"
+    preset: Literal["default", "thesis", "authors-code"] = "default"
+    """the defaults to start from: the product's, the text's, or the authors' released code's
+    (model/train/presets.py, docs/deviations.md); flags given explicitly win over it"""
+    reward: Literal["simple", "complex", "per_step", "per_step_goal"] = "simple"
     """reward scheme (model/env/rewards.py)"""
     iters: int = 6000
     """REINFORCE iterations (one Adam step each)"""
@@ -67,18 +76,31 @@ class ReinforceArgs:
     entropy: float = 0.0
     """entropy bonus coefficient (0: none, as the thesis)"""
     norm_group: Literal["initial", "current", "none"] = "initial"
-    """return normalisation groups: the game's initial distance, the distance at each move (the
-    original code), or no normalisation (see the module docstring)"""
+    """return normalisation groups: the game's initial distance, the distance left at each move
+    (the text and the original code), or no normalisation (see the module docstring)"""
+    norm_cap: int = 0
+    """with --norm-group current: distances of at least this many cells share one group (0: no
+    cap; the original code: 6)"""
     difficulty: Literal["uniform", "pairs"] = "uniform"
-    """training games: uniform difficulty then a pair, or uniform over pairs"""
+    """training games: uniform difficulty then a pair, or uniform over (start, goal) pairs"""
     freeze_embedder: bool = field(default=True, metadata={"flag": "--fine-tune"})
     """--fine-tune: train the embedder too (live embeddings, slower: no cache)"""
+    embedder_lr: float = 0.0
+    """with --fine-tune: the embedder's own Adam learning rate (0: --lr); the drop applies to it too"""
     residual: bool = True
     """--no-residual: do not add the embedder's logits to the head's"""
     use_lstm: bool = field(default=True, metadata={"flag": "--no-lstm"})
     """--no-lstm: feed-forward core, no memory"""
     use_position: bool = field(default=True, metadata={"flag": "--no-position"})
     """--no-position: no position encoding"""
+    position_freq: Literal["exp", "power"] = "exp"
+    """position-encoding frequencies: exp(-0.01 j) for even column j (the authors' code), or
+    1/100^(2i/d) with d = 128 values per axis (the text) (model/nets/position.py)"""
+    position_index: Literal["cell", "pixel_over_patch"] = "cell"
+    """position-encoding index: the cell's row/column, or trunc(52 * cell / 48) (the authors' code)"""
+    position_table: int = 0
+    """0: compute each position's code; N: look codes up in an N-row table, negative indices
+    counted from its end (the authors' code: 29)"""
     use_rgb: bool = field(default=True, metadata={"flag": "--no-rgb"})
     """--no-rgb: RGB input replaced by zeros (with --seg)"""
     logits_in_input: bool = field(default=True, metadata={"flag": "--no-logits-input"})
@@ -242,7 +264,9 @@ def agent_config(args: ReinforceArgs, grid: Grid):
         raise ValueError(f"unknown off-area fill {args.off_area_fill!r}: choose black or mean")
     fill = (0.0, 0.0, 0.0) if args.off_area_fill == "black" else tuple(ecfg.norm_mean)
     cfg = AgentConfig(embedder=ecfg.net,
-                      position=PositionConfig(dim=ecfg.net.latent, stride=grid.stride, patch=grid.patch),
+                      position=PositionConfig(dim=ecfg.net.latent, stride=grid.stride, patch=grid.patch,
+                                              freq=args.position_freq, index=args.position_index,
+                                              table_rows=args.position_table or None),
                       use_lstm=args.use_lstm, use_position=args.use_position, use_rgb=args.use_rgb,
                       residual=args.residual, logits_in_input=args.logits_in_input,
                       freeze_embedder=args.freeze_embedder, lstm_step="cell", seg=args.seg, unet=unet_cfg,
@@ -256,6 +280,8 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
     check_reward(args.reward)
     if args.norm_group not in ("initial", "current", "none"):
         raise ValueError(f"unknown return normalisation group {args.norm_group!r}: choose initial, current or none")
+    if args.norm_cap < 0 or args.position_table < 0 or args.embedder_lr < 0:
+        raise ValueError("--norm-cap, --position-table and --embedder-lr cannot be negative")
     torch.set_num_threads(args.threads)
     ds = PreparedDataset.open(resolve_dataset(args.dataset))
     grid = ds.grid
@@ -277,7 +303,13 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
         policy.load_state_dict(ck["state_dict"])
     frozen = ("seg_net.",) + (("patch_emb.",) if cfg.freeze_embedder else ())
     params = [p for n, p in policy.named_parameters() if not n.startswith(frozen)]
-    opt = torch.optim.Adam(params, lr=args.lr)
+    if cfg.freeze_embedder or not args.embedder_lr:
+        opt = torch.optim.Adam(params, lr=args.lr)
+    else:   # a fine-tuned embedder at its own learning rate (step_lr scales each group's base_lr)
+        emb = [p for n, p in policy.named_parameters() if n.startswith("patch_emb.")]
+        rest = [p for n, p in policy.named_parameters() if not n.startswith(("seg_net.", "patch_emb."))]
+        opt = torch.optim.Adam([{"params": rest, "base_lr": args.lr},
+                                {"params": emb, "lr": args.embedder_lr, "base_lr": args.embedder_lr}], lr=args.lr)
     gen = torch.Generator().manual_seed(args.seed)
 
     # Environments over the training and validation areas, and their embeddings.
@@ -309,6 +341,7 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
 
     meta = {"name": args.name, "dataset": ds.name, "dataset_hash": ds.hash, "split": "train",
             "command": command_line(), "train_args": asdict(args), "run": str(run.path),
+            "preset": presets.record(args),
             "embedder": {k: emeta.get(k) for k in ("path", "dataset_hash", "command", "iter", "val_acc")}}
     if emeta.get("dataset_hash") != ds.hash:
         print(f"note: the embedder was trained on another dataset ({emeta.get('dataset')})")
@@ -348,7 +381,10 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
             if args.norm_group == "none":
                 A = G
             else:
+                # each move's group: its game's initial distance, or the distance left where it was chosen
                 group = train_env.difficulty if args.norm_group == "initial" else ro["dist"]
+                if args.norm_cap:
+                    group = group.clamp(max=args.norm_cap)   # distances >= cap: one group (original code: 6)
                 A = normalise_returns(G, valid, group)
             n_moves = valid.sum()
             loss = -(ro["logp"] * A * valid).sum() / n_moves

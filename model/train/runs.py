@@ -51,8 +51,12 @@ class Run:
                 raise FileNotFoundError(f"{run.path}: nothing to resume (no state.pt); start it without --resume")
             saved = json.loads((run.path / "args.json").read_text())["args"]
             now = _jsonable(dataclasses.asdict(args))
+            # a field added after the run started ran as its default
+            defaults = _jsonable({f.name: f.default for f in dataclasses.fields(args)
+                                  if f.default is not dataclasses.MISSING})
             diff = sorted(k for k in set(saved) | set(now)
-                          if k not in ("iters", "threads", "cache_dir") and saved.get(k) != now.get(k))
+                          if k not in ("iters", "threads", "cache_dir")
+                          and saved.get(k, defaults.get(k)) != now.get(k))
             if diff:
                 raise ValueError(f"{run.path} was started with other settings ({', '.join(diff)}); "
                                  f"resume it with the same ones, or start a new run")
@@ -108,9 +112,10 @@ class Run:
 
 
 def step_lr(opt: torch.optim.Optimizer, lr: float, lr_drop: float, iters: int, it: int) -> None:
-    """The step schedule: `lr`, then 10x lower for the last (1 - lr_drop) of the iterations."""
+    """The step schedule: `lr`, then 10x lower for the last (1 - lr_drop) of the iterations.
+    A parameter group with its own "base_lr" (a fine-tuned embedder's) follows it instead."""
     for group in opt.param_groups:
-        group["lr"] = lr * (0.1 if it >= lr_drop * iters else 1.0)
+        group["lr"] = group.get("base_lr", lr) * (0.1 if it >= lr_drop * iters else 1.0)
 
 
 def _jsonable(d: dict) -> dict:
