@@ -1,7 +1,8 @@
-"""`airloc serve` (the web study) and `airloc study ...`: check and list study definitions,
-open or close a study, export its data, report humans against agents, set the researcher's
-password. The commands that read a study's data take `--db` (default: the server's setting,
-AIRLOC_DATABASE_URL) and a study given by id (as stored there) or by its definition file.
+"""`airloc serve` (the web study), `airloc worker` (plays the agents' queued games) and
+`airloc study ...`: check and list study definitions, open or close a study, export its data,
+report humans against agents, set the researcher's password. The commands that read a study's
+data take `--db` (default: the server's setting, AIRLOC_DATABASE_URL) and a study given by id
+(as stored there) or by its definition file.
 """
 
 from __future__ import annotations
@@ -39,12 +40,15 @@ def cmd_serve(a: argparse.Namespace) -> int:
     settings = Settings(**overrides)
     if settings.agent_threads == 0 and a.agent_threads:
         settings = settings.model_copy(update={"agent_threads": a.agent_threads})
+    if a.no_agent_thread:
+        settings = settings.model_copy(update={"agent_thread": False})
     if a.workers > 1:
         # Each worker process builds its own app from the environment; the schema, the studies'
         # rows and the researcher's password are set up once here, before they start.
         studies = prepare(settings)
         os.environ.update({"AIRLOC_DATABASE_URL": settings.database_url, "AIRLOC_HOST": settings.host,
                            "AIRLOC_PORT": str(settings.port), "AIRLOC_AGENT_THREADS": str(settings.agent_threads),
+                           "AIRLOC_AGENT_THREAD": "1" if settings.agent_thread else "0",
                            "AIRLOC_STUDIES": json.dumps([str(p) for p in settings.studies])})
     else:
         app = create_app(settings)
@@ -56,12 +60,49 @@ def cmd_serve(a: argparse.Namespace) -> int:
               f"   (Prolific: ...?PROLIFIC_PID={{{{%PROLIFIC_PID%}}}}&STUDY_ID={{{{%STUDY_ID%}}}}&SESSION_ID={{{{%SESSION_ID%}}}})")
     print(f"  researcher area: http://{settings.host}:{settings.port}/researcher (user {settings.researcher_user!r})")
     print(f"  database: {settings.database_url}" + (f"  ({a.workers} worker processes)" if a.workers > 1 else ""))
+    print("  agents' games: played by " + ("a thread of " + ("each web worker" if a.workers > 1 else "this process")
+                                           if settings.agent_thread else
+                                           f"`airloc worker --db {settings.database_url}` (not by this server)"))
     opts = server_options(settings)
     if a.workers > 1:
         uvicorn.run("app.main:app_from_environment", factory=True, workers=a.workers, host=settings.host,
                     port=settings.port, log_level=a.log_level, **opts)
     else:
         uvicorn.run(app, host=settings.host, port=settings.port, log_level=a.log_level, **opts)
+    return 0
+
+
+def cmd_worker(a: argparse.Namespace) -> int:
+    """Play queued agent jobs until SIGTERM or Ctrl-C (then finish or give back the current game)."""
+    import logging
+    import signal
+    import threading
+
+    from app.worker import HEARTBEAT_S, STALE_AFTER_S, Worker
+
+    logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    sessions, url = _sessions(a.db)
+    worker = Worker(sessions, torch_threads=a.threads,
+                    heartbeat_s=HEARTBEAT_S if a.heartbeat is None else a.heartbeat,
+                    stale_after_s=STALE_AFTER_S if a.stale_after is None else a.stale_after)
+    stop = threading.Event()
+
+    def on_signal(signum, _frame):
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    print(f"agent worker {worker.id} on {url}: playing queued agent games (SIGTERM or Ctrl-C stops it)", flush=True)
+    try:
+        worker.start()
+        while not stop.wait(0.5):
+            if not worker.alive:
+                raise RuntimeError("the agent worker's loop stopped")
+    finally:
+        worker.stop(grace_s=a.grace)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        sessions.dispose()
+    print(f"agent worker {worker.id} stopped ({worker.played} games played)", flush=True)
     return 0
 
 
@@ -77,10 +118,40 @@ def cmd_check(a: argparse.Namespace) -> int:
               f"{g.n_scored} scored games from {s.definition.split!r} ({pool}), "
               f"{len(s.practice_pool)} practice games from {s.definition.practice_split!r}, "
               f"T={g.max_moves}, {g.time_limit_s:g} s")
+        on = study_options(s.definition)
+        if on:
+            print(f"  options: {'; '.join(on)}")
         for ag in s.agents:
             ck = ag.identity["checkpoint"]
             print(f"  agent {ag.name!r}: {ag.spec.text}" + (f" (sha256 {ag.identity['checkpoint_sha256'][:12]})" if ck else ""))
     return 0
+
+
+def study_options(d) -> list[str]:
+    """The study options (issue 12) a definition turns on, in words (all are off by default)."""
+    on = []
+    if d.completion.auto_redirect:
+        on.append(f"automatic redirect to the completion URL after {d.completion.redirect_delay_s} s")
+    dv = d.device
+    if dv.has_rules:
+        rules = [f"window at least {dv.min_width or 'any'} x {dv.min_height or 'any'} px"] \
+            if dv.min_width or dv.min_height else []
+        rules += [] if dv.touch else ["no touch-only devices"]
+        on.append("device rules: " + ", ".join(rules))
+    if not dv.record:
+        on.append("device report only to check the rules")
+    q = d.questionnaire
+    if q.enabled:
+        from app.studies import QUESTION_IDS
+
+        on.append("questionnaire: " + ", ".join(f"{k} ({getattr(q, k)})" for k in QUESTION_IDS
+                                                 if getattr(q, k) != "off"))
+    if d.comprehension.enabled:
+        n = len(d.comprehension.questions)
+        on.append(f"comprehension check: {n} question{'s' * (n != 1)}")
+    if not d.games.store_practice:
+        on.append("practice games not stored")
+    return on
 
 
 def cmd_list(a: argparse.Namespace) -> int:
@@ -178,20 +249,23 @@ def cmd_export(a: argparse.Namespace) -> int:
 
     sessions, url = _sessions(a.db)
     st = _load(a.study, sessions, url)
-    opts = ex.ExportOptions(include_practice=a.include_practice, include_withdrawn=a.include_withdrawn)
+    opts = ex.ExportOptions(include_practice=a.include_practice, include_withdrawn=a.include_withdrawn,
+                            participants=a.participants, include_pilot=a.include_pilot)
     with sessions() as db:
-        files = ex.csv_files(db, st, opts)
+        files = ex.csv_files(db, st, opts, _now())
     out = Path(a.out) if a.out else runs_dir() / "study" / st.id / "export"
     ex.write_folder(files, out, overwrite=a.overwrite)
+    print(opts.selection.describe())
     for name, text in files.items():
-        print(f"{out / name}: {text.count(chr(10)) - 1} rows")
+        if name.endswith(".csv"):
+            print(f"{out / name}: {text.count(chr(10)) - 1} rows")
     return 0
 
 
 def cmd_report(a: argparse.Namespace) -> int:
     import json
 
-    from app.services import agent_runner as ar
+    from app.services import agent_games as ar
     from app.services import statistics as stats
     from model.io import atomic_write_text
     from model.paths import runs_dir
@@ -205,8 +279,12 @@ def cmd_report(a: argparse.Namespace) -> int:
         n = ar.run_missing(sessions, _now, st, progress=not a.quiet)
         if not a.quiet:
             print(f"agents played {n} missing games")
+    from app.services.population import Selection
+
+    sel = Selection(a.participants, include_pilot=a.include_pilot)
     with sessions() as db:
-        rep = stats.report(stats.load(db, st), a.resamples, a.seed, _now())
+        rep = stats.report(stats.load(db, st, sel, _now(), include_abandoned=a.include_abandoned),
+                           a.resamples, a.seed, _now())
     out = Path(a.out) if a.out else runs_dir() / "study" / st.id / "report"
     md = stats.markdown(rep)
     atomic_write_text(out / "report.json", json.dumps(rep, indent=1) + "\n")
@@ -239,6 +317,12 @@ def _db_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--db", help="database URL (default: AIRLOC_DATABASE_URL or sqlite:///var/airloc.sqlite)")
 
 
+def _selection_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--participants", choices=["completed", "all"], default="completed",
+                   help="completed participants only (default), or all who have not withdrawn")
+    p.add_argument("--include-pilot", action="store_true", help="keep pilot runs (flagged `pilot`)")
+
+
 def register_study_commands(sub: argparse._SubParsersAction) -> None:
     chk = sub.add_parser("check", help="validate study definition files against their datasets")
     chk.add_argument("files", nargs="+", help="study definition files (TOML)")
@@ -266,6 +350,7 @@ def register_study_commands(sub: argparse._SubParsersAction) -> None:
     ex.add_argument("--out", help="output folder (default runs/study/<id>/export)")
     ex.add_argument("--include-practice", action="store_true", help="keep practice games (flagged in `practice`)")
     ex.add_argument("--include-withdrawn", action="store_true", help="keep withdrawn participants")
+    _selection_args(ex)
     ex.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     ex.set_defaults(func=cmd_export)
 
@@ -277,6 +362,9 @@ def register_study_commands(sub: argparse._SubParsersAction) -> None:
     rp.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples of participants (default 2000)")
     rp.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
     rp.add_argument("--quiet", action="store_true", help="no progress bar")
+    _selection_args(rp)
+    rp.add_argument("--include-abandoned", action="store_true",
+                    help="count abandoned games (left mid-game) as failures (default: left out of every rate)")
     rp.set_defaults(func=cmd_report)
 
     pw = sub.add_parser("password", help="set a new random researcher password (printed once) and end all sessions")
@@ -297,7 +385,22 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="web worker processes (default 1; several need PostgreSQL or share one SQLite file)")
     p.add_argument("--agent-threads", type=int, default=1,
                    help="torch threads for the agents' worker (default 1: the web requests keep a core)")
+    p.add_argument("--no-agent-thread", action="store_true",
+                   help="do not play the agents' queued games in this server: `airloc worker` does")
     p.set_defaults(func=cmd_serve)
+
+    w = sub.add_parser("worker", help="play the agents' queued games (for `airloc serve --no-agent-thread`)")
+    _db_arg(w)
+    w.add_argument("--threads", type=int, default=1, help="torch threads for the agents (default 1)")
+    w.add_argument("--heartbeat", type=float, default=None, metavar="S",
+                   help="seconds between the heartbeats of a game being played (default 10)")
+    w.add_argument("--stale-after", type=float, default=None, metavar="S",
+                   help="a game whose worker sent no heartbeat for this long goes back to the queue (default "
+                        "60; keep it the same for every worker, and well above every worker's --heartbeat)")
+    w.add_argument("--grace", type=float, default=10.0, metavar="S",
+                   help="on SIGTERM, wait this long for the game being played (default 10), then give it back")
+    w.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    w.set_defaults(func=cmd_worker)
 
     st = sub.add_parser("study", help="studies: check, list, open, close, export, report, password, screenshot")
     ssub = st.add_subparsers(dest="study_cmd", required=True)

@@ -18,7 +18,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 from sqlalchemy.types import TypeDecorator
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 
 
 class SchemaError(RuntimeError):
@@ -54,7 +54,7 @@ READ, WRITE = "read", "write"
 
 
 def make_engine(url: str, mode: str = WRITE, pool_size: int = 8, busy_timeout_s: float = 5.0,
-                synchronous: str = "FULL") -> Engine:
+                synchronous: str = "NORMAL") -> Engine:
     """An engine for one kind of transaction. On SQLite a read transaction is a plain (deferred)
     BEGIN: in WAL mode it never takes the write lock and never waits for a writer. A write
     transaction is BEGIN IMMEDIATE: it takes the write lock before its first read, so a
@@ -74,7 +74,7 @@ def make_engine(url: str, mode: str = WRITE, pool_size: int = 8, busy_timeout_s:
         dbapi_conn.isolation_level = None
         cur = dbapi_conn.cursor()
         cur.execute("PRAGMA journal_mode=WAL")
-        cur.execute(f"PRAGMA synchronous={synchronous}")   # FULL: a committed move survives a power cut
+        cur.execute(f"PRAGMA synchronous={synchronous}")   # see Settings.sqlite_synchronous
         cur.execute("PRAGMA foreign_keys=ON")
         cur.execute(f"PRAGMA busy_timeout={int(busy_timeout_s * 1000)}")
         cur.close()
@@ -106,7 +106,7 @@ class Database:
     """
 
     def __init__(self, url: str, pool_size: int = 40, write_wait_s: float = 10.0, busy_timeout_s: float = 5.0,
-                 synchronous: str = "FULL"):
+                 synchronous: str = "NORMAL"):
         self.url = url
         self.is_sqlite = make_url(url).get_backend_name() == "sqlite"
         self.write_wait_s = write_wait_s
@@ -213,8 +213,19 @@ def _v4_study_options(conn: Connection) -> None:
                 conn.execute(text(f"ALTER TABLE {table} ADD COLUMN {ddl}"))
 
 
+def _v5_agent_jobs(conn: Connection) -> None:
+    """Version 5 (issues 13, 14): agent jobs in the database (app/worker.py plays them), so several
+    web workers and `airloc worker` processes share one queue."""
+    from app import models as m
+
+    # (v2 creates its tables from today's models, so the table may be there already)
+    for name in m.NEW_IN_V5:
+        Base.metadata.tables[name].create(conn, checkfirst=True)
+
+
 # MIGRATIONS[v] upgrades a version v-1 database to version v. Version 1 is the first layout.
-MIGRATIONS: dict[int, Migration] = {2: _v2_researcher_tools, 3: _v3_resume_codes, 4: _v4_study_options}
+MIGRATIONS: dict[int, Migration] = {2: _v2_researcher_tools, 3: _v3_resume_codes, 4: _v4_study_options,
+                                    5: _v5_agent_jobs}
 
 
 def _version(conn: Connection) -> int | None:

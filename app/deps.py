@@ -29,7 +29,7 @@ class Services:
     clock: Callable[[], datetime]
     db: Database
     templates: Jinja2Templates
-    runner: Any                      # app.services.agent_runner.AgentRunner
+    runner: Any                      # app.services.agent_games.AgentGames
     credentials: Any                 # app.services.researcher_auth.Credentials
     throttle: Any                    # app.services.researcher_auth.LoginThrottle
 

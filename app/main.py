@@ -26,11 +26,12 @@ from app.errors import ApiError
 from app.middleware import BodyLimit, SecurityHeaders
 from app.researcher_deps import LoginRequired, PageError
 from app.routes import agents, game, participant, researcher
-from app.services import agent_runner, researcher_auth, sweep
+from app.services import agent_games, researcher_auth, sweep
 from app.services.studies import LoadedStudy, open_study, register
 from app.settings import Settings
 from app.storage import StorageProblem, storage_problem
 from app.studies import load_study
+from app.worker import Worker
 from model.env.grid import action_table
 from model.paths import PROJECT_ROOT
 
@@ -85,7 +86,7 @@ def prepare(settings: Settings, clock: Callable[[], datetime] = utcnow) -> dict[
         with database.write() as db:
             for s in studies.values():
                 register(db, s, clock())
-                agent_runner.register_agents(db, s, clock())
+                agent_games.register_agents(db, s, clock())
             credentials = researcher_auth.bootstrap(db, settings, clock())
     finally:
         database.dispose()
@@ -117,11 +118,16 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
     with database.write() as db:
         for s in studies.values():
             register(db, s, clock())
-            agent_runner.register_agents(db, s, clock())
+            agent_games.register_agents(db, s, clock())
         sweep.run(db, studies, clock())
         credentials = researcher_auth.bootstrap(db, settings, clock())
     _announce(settings, credentials)
-    runner = agent_runner.AgentRunner(database, clock, settings.agent_threads)
+    # The agents' games are jobs in the database; this process plays them in a thread unless
+    # told not to (then `airloc worker` processes do). The thread starts with the server, or
+    # when this process first queues a job (apps driven without their lifespan, as in tests).
+    worker = (Worker(database, clock, studies=studies, only=studies, torch_threads=settings.agent_threads)
+              if settings.agent_thread else None)
+    runner = agent_games.AgentGames(database, clock, wake=worker.wake if worker else None)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -139,6 +145,8 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
                     log.exception("sweep failed")
 
         task = asyncio.create_task(sweeper())
+        if worker is not None:
+            worker.start()
         for s in studies.values():      # agents catch up on the games they have not played yet
             if s.agents and s.definition.agents.run_on_start:
                 try:
@@ -147,7 +155,8 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
                     log.exception("queueing the agents of study %s failed", s.id)
         yield
         task.cancel()
-        await run_in_threadpool(runner.stop)
+        if worker is not None:
+            await run_in_threadpool(worker.stop)
         database.dispose()
 
     app = FastAPI(title="AiRLoc study", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)
@@ -161,6 +170,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
     app.state.settings, app.state.studies, app.state.clock = settings, studies, clock
     app.state.db = app.state.sessions = database
     app.state.engine, app.state.runner, app.state.templates = database.engine, runner, templates
+    app.state.worker = worker
 
     app.include_router(participant.router)
     app.include_router(game.router)

@@ -15,6 +15,7 @@
                    stored games (plays with actor_kind 'agent', one per game) belong to that name
     researcher_credentials   the researcher's login (a scrypt hash, never the password)
     researcher_sessions      logged-in researcher browsers (sha256 of the cookie, CSRF token, expiry)
+    agent_jobs     an agent's game of a study for a worker to play (v5): queued, claimed, done or failed
 """
 
 from __future__ import annotations
@@ -243,3 +244,47 @@ NEW_IN_V3 = ("login_attempts",)
 # v4 (issue 12): columns added to existing tables
 NEW_COLUMNS_IN_V4 = {"participants": ("pilot", "device", "comprehension_at", "questionnaire", "questionnaire_at"),
                      "studies": ("pilot_token",)}
+
+
+# Agent jobs (v5): statuses and priorities.
+JOB_QUEUED, JOB_RUNNING, JOB_DONE, JOB_FAILED = "queued", "running", "done", "failed"
+JOB_STATUSES = (JOB_QUEUED, JOB_RUNNING, JOB_DONE, JOB_FAILED)
+INTERACTIVE, BATCH = "interactive", "batch"
+
+
+class AgentJob(Base):
+    """One agent on one game of one study, for a worker to play (app/worker.py). Queued by the
+    researcher's "run agents" (or at start), claimed by a worker, done once the agent's game is
+    stored in plays (the cache: a game stored already is done without playing). In the database,
+    so every web worker sees the same queue and progress, and several workers share it.
+
+    Rows queued together for an agent share `job_id`: the pages show each agent's latest job.
+    At most one open (queued or running) row per (study, agent, game). A `running` row whose
+    `heartbeat_at` is too old belongs to a worker that died: it goes back to queued."""
+
+    __tablename__ = "agent_jobs"
+    __table_args__ = (Index("ix_agent_jobs_claim", "status", "priority", "id"),
+                      Index("ix_agent_jobs_study_agent", "study_id", "agent", "job_id"),
+                      Index("ux_agent_jobs_open", "study_id", "agent", "game_key", unique=True,
+                            sqlite_where=text("status IN ('queued', 'running')"),
+                            postgresql_where=text("status IN ('queued', 'running')")))
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    job_id: Mapped[int] = mapped_column(Integer)                    # the rows queued together for an agent
+    study_id: Mapped[str] = mapped_column(ForeignKey("studies.id"))
+    agent: Mapped[str] = mapped_column(String(128))                 # = agents.name, plays.actor
+    game_key: Mapped[str] = mapped_column(String(200))              # GameSpec.key (not always in `games` yet)
+    game: Mapped[dict] = mapped_column(JSON)                        # the GameSpec itself
+    priority: Mapped[str] = mapped_column(String(12))               # interactive | batch (claimed first: interactive)
+    status: Mapped[str] = mapped_column(String(8))                  # queued | running | done | failed
+    computed: Mapped[bool | None] = mapped_column(Boolean)          # done: played now (else found stored)
+    error: Mapped[str | None] = mapped_column(Text)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)       # claims; a game that kills workers fails
+    claimed_by: Mapped[str | None] = mapped_column(String(128))     # host:pid:id of the worker playing it
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime)
+    started_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    heartbeat_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+    finished_at: Mapped[datetime | None] = mapped_column(UTCDateTime)
+
+
+NEW_IN_V5 = ("agent_jobs",)

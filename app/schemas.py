@@ -10,7 +10,8 @@ from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt, Strin
 from model.env.grid import ACTION_NAMES, N_ACTIONS
 
 EVENT_KINDS = ("page_load", "reload", "focus_lost", "focus_back", "hidden", "visible", "unload",
-               "game_shown", "result_shown")
+               "game_shown", "result_shown",
+               "device")     # the page's screen and pointer (issue 12); checked against the study's device rules
 
 
 class _In(BaseModel):
@@ -73,7 +74,7 @@ class GameOut(BaseModel):
     current_image: str | None = None
     goal_image: str | None = None
     seen: list[SeenOut] | None = None
-    outcome: Literal["success", "out_of_moves", "timeout"] | None = None
+    outcome: Literal["success", "out_of_moves", "timeout", "abandoned"] | None = None
     time_used_s: float | None = None
     repeated: bool | None = None
 

@@ -40,9 +40,12 @@ class Settings(BaseSettings):
     threads: int = Field(40, ge=2, le=512)
     # A write waits at most this long for the database (then 503 with Retry-After).
     write_wait_s: float = Field(10.0, gt=0, le=120)
-    # SQLite's synchronous setting: FULL (a committed move survives a power cut) or NORMAL
-    # (survives a crash or kill -9 of the server, not a power cut; faster commits).
-    sqlite_synchronous: str = Field("FULL", pattern="^(FULL|NORMAL)$")
+    # SQLite's synchronous setting. NORMAL (default, WAL mode): a committed move survives a crash
+    # or kill -9 of the server (tested) and the database is never corrupted, but a power cut or OS
+    # crash may lose the last commits; commits then need no fsync, which is what lets one process
+    # serve a launch's arrival (docs/study.md). FULL: each commit is fsynced and survives a power
+    # cut too, at a few ms per write under load. PostgreSQL keeps its own (synchronous_commit).
+    sqlite_synchronous: str = Field("NORMAL", pattern="^(FULL|NORMAL)$")
 
     # The researcher area (/researcher). With no password set here (AIRLOC_RESEARCHER_PASSWORD),
     # one is generated at the first start, printed once, and only its hash is stored.
@@ -56,6 +59,9 @@ class Settings(BaseSettings):
     # Torch threads for the agents' worker (0: leave torch's own setting). `airloc serve` uses 1,
     # so inference never takes both cores from the web requests.
     agent_threads: int = Field(0, ge=0, le=64)
+    # Play the agents' queued games in a thread of the web process (the default). Off
+    # (`airloc serve --no-agent-thread`): `airloc worker` processes play them, web workers only serve.
+    agent_thread: bool = True
 
     @field_validator("studies")
     @classmethod

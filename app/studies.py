@@ -11,7 +11,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, field_validator, model_validator
 
 from model.data.dataset import SPLITS
 
@@ -34,7 +34,7 @@ class GamesSection(_Section):
     time_limit_s: float = Field(60.0, gt=0, le=3600)
     # false: practice games are deleted (moves, images, the game) once practice is over (the
     # scored games begin, the participant withdraws or times out); only their number is kept
-    store_practice: bool = True
+    store_practice: StrictBool = True
 
     @field_validator("per_difficulty")
     @classmethod
@@ -68,7 +68,7 @@ class CompletionSection(_Section):
     redirect_url: str = ""
 
     # true: the end page shows the code, then goes to redirect_url by itself after redirect_delay_s
-    auto_redirect: bool = False
+    auto_redirect: StrictBool = False
     redirect_delay_s: int = Field(5, ge=0, le=120)
 
     @field_validator("redirect_url")
@@ -90,9 +90,9 @@ class DeviceSection(_Section):
 
     min_width: int = Field(0, ge=0, le=10000)     # CSS px of the browser window (viewport)
     min_height: int = Field(0, ge=0, le=10000)
-    touch: bool = True                            # false: devices with a touch screen only (no mouse) are turned away
+    touch: StrictBool = True                      # false: devices with a touch screen only (no mouse) are turned away
     # the page reports its viewport, screen, pixel ratio and pointer once (an event `device`)
-    record: bool = True
+    record: StrictBool = True
 
     @property
     def has_rules(self) -> bool:

@@ -37,7 +37,10 @@ class FakeClock:
 
 def study_toml(dataset: Path | str, study_id: str = "t", per_difficulty: dict[int, int] | None = None,
                time_limit_s: float = 60, release_after_min: float = 30, code: str = "",
-               redirect_url: str = "", split: str = "test", practice_split: str = "train") -> str:
+               redirect_url: str = "", split: str = "test", practice_split: str = "train",
+               auto_redirect: bool = False, redirect_delay_s: int = 5, store_practice: bool = True,
+               extra: str = "") -> str:
+    """A study file for tests; `extra` is appended (more sections: [device], [questionnaire]...)."""
     mix = per_difficulty or {1: 1, 2: 1, 3: 1, 4: 1}
     mix_s = ", ".join(f"{d} = {n}" for d, n in mix.items())
     return f'''id = "{study_id}"
@@ -48,17 +51,20 @@ practice_split = "{practice_split}"
 [games]
 per_difficulty = {{ {mix_s} }}
 time_limit_s = {time_limit_s}
+store_practice = {str(store_practice).lower()}
 [assignment]
 release_after_min = {release_after_min}
 [completion]
 code = "{code}"
 redirect_url = "{redirect_url}"
+auto_redirect = {str(auto_redirect).lower()}
+redirect_delay_s = {redirect_delay_s}
 [text]
 consent = "You agree to play a few games."
 instructions = """Find the goal.
 
 - Q W E, A D, Z X C move you."""
-'''
+''' + extra
 
 
 def free_port() -> int:

@@ -160,7 +160,7 @@ def test_researcher_pages_in_the_browser(server, browser):
         page.click("#dl-zip")
     assert dl.value.suggested_filename == "t-export.zip"
     page.check("input[name=practice]")
-    assert page.get_attribute("#dl-moves", "href").endswith("/export/moves.csv?practice=1")
+    assert page.get_attribute("#dl-moves", "href").endswith("/export/moves.csv?participants=completed&practice=1")
     shot(page, "r08-export")
     page.goto(f"{url}/researcher/studies/t/agents")
     assert page.locator("#agents-table tbody tr").count() == 3

@@ -56,13 +56,14 @@ def test_hostile_ids_and_headers_arrive_inert(tmp_path):
         c.post(f"/api/games/{g['game']}/start")
         c.post(f"/api/games/{g['game']}/moves", json={"step": 0, "action": 0})
     rc, _ = researcher_client(app)
-    text = rc.get("/researcher/studies/t/export/participants.csv").text
+    # (they are practising, not completed: asked for with participants=all)
+    text = rc.get("/researcher/studies/t/export/participants.csv?participants=all").text
     rows = list(csv.DictReader(io.StringIO(text)))
     assert [r["participant"] for r in rows] == ["'+1-555", "'@SUM", "'-x"]
     assert [r["user_agent"] for r in rows] == ["'" + v for v in hostile.values()]
     assert {r["prolific_study_id"] for r in rows} == {"'+1+1"} and {r["prolific_session_id"] for r in rows} == {"'@x"}
     for line in csv.reader(io.StringIO(text)):          # no cell at all starts a formula
         assert not any(v[:1] in ("=", "+", "-", "@", "\t", "\r") for v in line)
-    moves = list(csv.DictReader(io.StringIO(rc.get("/researcher/studies/t/export/moves.csv?practice=1").text)))
+    moves = list(csv.DictReader(io.StringIO(rc.get("/researcher/studies/t/export/moves.csv?practice=1&participants=all").text)))
     assert {r["actor"] for r in moves} == {"'+1-555", "'@SUM", "'-x"} and {r["practice"] for r in moves} == {"true"}
     assert rc.get("/researcher/studies/t/export/nothing.csv").status_code == 404

@@ -212,11 +212,13 @@ def test_exports_match_the_script_and_the_agents(sim):
     rc = sim["rc"]
     z = zipfile.ZipFile(io.BytesIO(rc.get("/researcher/studies/t/export/all.zip").content))
     files = {Path(n).name: z.read(n).decode() for n in z.namelist()}
-    assert set(files) == {"moves.csv", "games.csv", "participants.csv", "data_dictionary.csv"}
+    assert set(files) == {"moves.csv", "games.csv", "participants.csv", "events.csv", "questionnaire.csv",
+                          "data_dictionary.csv", "selection.txt"}
+    assert "completed participants only" in files["selection.txt"]
     moves, games, people = (read_csv(files[n]) for n in ("moves.csv", "games.csv", "participants.csv"))
     # one schema for humans and agents; the dictionary describes every column
     dictionary = read_csv(files["data_dictionary.csv"])
-    for name in ("moves.csv", "games.csv", "participants.csv"):
+    for name in ("moves.csv", "games.csv", "participants.csv", "events.csv", "questionnaire.csv"):
         header = next(csv.reader(io.StringIO(files[name])))
         assert header == [d["column"] for d in dictionary if d["file"] == name]
         assert all(d["description"] for d in dictionary if d["file"] == name)
@@ -287,7 +289,10 @@ def check_report(rep: dict, sim) -> None:
     k = sum(s.outcome == "success" for s in script)
     humans = rep["same_games"][0]
     assert humans["actor"] == "humans" and rep["humans"]["participants"] == 5 and rep["humans"]["games"] == n
-    assert rep["humans"]["excluded"] == {"withdrawn_participants": 1, "practice_games": 1}
+    assert rep["humans"]["excluded"] == {"withdrawn_participants": 1, "practice_games": 1, "pilot_participants": 0,
+                                         "not_completed_participants": 0, "not_completed_games": 0,
+                                         "abandoned_games": 0}
+    assert rep["selection"]["participants"] == "completed" and rep["small_sample"]
     s = humans["summary"]
     assert s["games"] == n and s["successes"] == k and s["success_pct"] == pytest.approx(100 * k / n)
     assert s["success_ci95"] == pytest.approx(wilson(k, n), abs=1e-9)

@@ -29,8 +29,10 @@ def test_new_database_gets_schema_wal_and_foreign_keys(tmp_path):
     with engine.connect() as c:
         assert c.execute(text("PRAGMA journal_mode")).scalar_one() == "wal"
         assert c.execute(text("PRAGMA foreign_keys")).scalar_one() == 1
-        assert c.execute(text("PRAGMA synchronous")).scalar_one() == 2   # FULL
+        assert c.execute(text("PRAGMA synchronous")).scalar_one() == 1   # NORMAL (Settings.sqlite_synchronous)
     assert init_schema(engine) == SCHEMA_VERSION                      # a second start changes nothing
+    with make_engine(f"sqlite:///{tmp_path}/sub/db.sqlite", synchronous="FULL").connect() as c:
+        assert c.execute(text("PRAGMA synchronous")).scalar_one() == 2   # FULL, when asked for
 
 
 def test_migrations_run_in_order_and_are_recorded(tmp_path):

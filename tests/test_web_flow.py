@@ -298,15 +298,28 @@ def test_client_clock_running_out_early_does_not_end_the_game(web):
     assert g["status"] == "finished" and g["outcome"] == "timeout" and g["time_used_s"] == 60.0
 
 
-def test_sweep_times_out_games_left_running(web):
+def test_sweep_ends_games_left_running(web):
+    """The sweep ends a game left running past its deadline: abandoned when nothing was heard
+    from the participant near the deadline (the page had gone), timed out when they were there
+    (issue 12: the two used to be one outcome)."""
     from app.services import sweep
 
     c = web.client()
     tok = started_practice(web, c)
     web.clock.advance(120)
     out = sweep.run_committed(web.app.state.sessions, web.app.state.studies, web.clock)
-    assert out["games_timed_out"] == 1
-    assert web.play_row(tok).outcome == "timeout"
+    assert out["games_abandoned"] == 1 and out["games_timed_out"] == 0
+    assert web.play_row(tok).outcome == "abandoned"
+
+    tok = c.post("/api/s/t/practice").json()["game"]
+    c.post(f"/api/games/{tok}/start")
+    web.clock.advance(55)
+    c.post("/api/s/t/ping")                   # the page is there 5 s before the deadline
+    web.clock.advance(10)
+    assert sweep.run_committed(web.app.state.sessions, web.app.state.studies, web.clock)["games_timed_out"] == 0
+    web.clock.advance(10)                     # the sweep decides once the page's own call could have come
+    out = sweep.run_committed(web.app.state.sessions, web.app.state.studies, web.clock)
+    assert out["games_timed_out"] == 1 and web.play_row(tok).outcome == "timeout"
 
 
 def test_abandoned_scored_slots_are_released_and_refilled_on_return(web):

@@ -1,9 +1,8 @@
-"""The model server's routes (researcher only): the study's agents, running them, uploading a
-checkpoint, an agent's trajectory for a game, and the policy's distribution at a given state."""
+"""The model server's routes (researcher only): the study's agents, running them (jobs a worker
+plays), uploading a checkpoint, an agent's trajectory for a game, and the policy's distribution at
+a given state (both answered by this process within the request: app/services/agent_games.py)."""
 
 from __future__ import annotations
-
-from concurrent.futures import TimeoutError as FutureTimeout
 
 from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse
@@ -14,7 +13,7 @@ from app.deps import AppState, Now
 from app.errors import ApiError, not_found
 from app.researcher_deps import CsrfResearcher, Researcher, RStudy, checked_form
 from app.routes.researcher import back, render
-from app.services import agent_runner as ar
+from app.services import agent_games as ag
 from app.services import researcher as rs
 from app.services.agent_uploads import UploadError, add_uploaded_agent
 from app.services.studies import LoadedStudy
@@ -25,7 +24,7 @@ UPLOAD_PATH = "/researcher/studies/{study_id}/agents/upload"
 
 
 def _agent_name(db, st: LoadedStudy, name: str) -> str:
-    names = ar.agent_names(db, st)
+    names = ag.agent_names(db, st)
     if name not in names:
         raise not_found(f"study {st.id!r} has no agent {name!r} (agents: {', '.join(names) or 'none'})")
     return name
@@ -37,7 +36,7 @@ def _game(db, st: LoadedStudy, key: str) -> GameSpec:
     row = db.get(m.Game, key) if len(key) <= 200 else None
     if row is None or row.dataset_hash != st.dataset.hash:
         raise not_found(f"no game {key!r} in study {st.id!r}'s dataset")
-    return ar.spec_from_game_row(row, st.definition.games.time_limit_s)
+    return ag.spec_from_game_row(row, st.definition.games.time_limit_s)
 
 
 @router.get("/studies/{study_id}/agents", response_class=HTMLResponse)
@@ -50,7 +49,7 @@ def agents_page(request: Request, st: RStudy, s: Researcher, app: AppState, done
 
 def _names(app, st: LoadedStudy) -> list[str]:
     with app.db.read() as db:
-        return ar.agent_names(db, st)
+        return ag.agent_names(db, st)
 
 
 @router.post("/studies/{study_id}/agents/run")
@@ -80,7 +79,7 @@ async def upload_agent(request: Request, st: RStudy, s: Researcher, app: AppStat
     if len(data) > limit:
         return back(f"/researcher/studies/{st.id}/agents", error=f"the file is over {limit} bytes")
     try:
-        rec = await run_in_threadpool(add_uploaded_agent, app.db, app.runner, st, data, f.filename or "upload",
+        rec = await run_in_threadpool(add_uploaded_agent, app.db, st, data, f.filename or "upload",
                                       str(form.get("name", "")), form.get("privileged") == "1",
                                       app.settings.uploads_dir, t)
     except UploadError as e:
@@ -110,10 +109,7 @@ def agent_trajectory(name: str, game: str, st: RStudy, s: Researcher, app: AppSt
     """The agent's game (played now if it has not played it yet; then stored)."""
     with app.db.read() as db:
         name, spec = _agent_name(db, st, name), _game(db, st, game)
-    try:
-        t = app.runner.trajectory(st, name, spec)
-    except FutureTimeout:
-        raise ApiError(503, "busy", "the agents' worker did not answer in time; try again") from None
+    t = app.runner.trajectory(st, name, spec)     # (the agent busy for too long: 503 busy, Retry-After)
     rec = t.to_dict()
     return {"agent": name, "game": spec.key, "outcome": t.outcome, "success": t.success, "n_moves": t.n_steps,
             "final": list(t.final_cell), "steps": rec["steps"], "record": rec}
@@ -131,8 +127,6 @@ def agent_policy(name: str, game: str, st: RStudy, s: Researcher, app: AppState,
         raise ApiError(422, "invalid_request", f"actions must be comma-separated integers 0..7, got {actions!r}") from None
     try:
         out = app.runner.probe(st, name, spec, path)
-    except FutureTimeout:
-        raise ApiError(503, "busy", "the agents' worker did not answer in time; try again") from None
-    except ar.ProbeError as e:
+    except ag.ProbeError as e:
         raise ApiError(409 if "ends after" in str(e) else 422, "bad_path", str(e)) from None
     return {"game": spec.key, "actions": path, **out}

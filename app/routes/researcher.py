@@ -22,6 +22,7 @@ from app.researcher_deps import PageError, Researcher, RStudy, checked_form
 from app.services import agent_runner as ar
 from app.services import exports as ex
 from app.services import participants as pp
+from app.services import population as pop
 from app.services import replay as rp
 from app.services import researcher as rs
 from app.services import researcher_auth as auth
@@ -30,7 +31,7 @@ from app.services.records import trajectory
 from app.services.studies import LoadedStudy
 
 router = APIRouter(prefix="/researcher")
-OUTCOMES = ("success", "out_of_moves", "timeout")
+OUTCOMES = ("success", "out_of_moves", "timeout", "abandoned")
 FIGURES = ("success-by-difficulty.png",)
 MAX_RESAMPLES = 20000
 FormField = Annotated[str, Form(max_length=1000)]
@@ -130,7 +131,8 @@ def study_page(request: Request, st: RStudy, s: Researcher, app: AppState, t: No
     with app.db.read() as db:
         return render(request, "study.html", s, st=st, progress=rs.progress(db, st, t),
                       participants=rs.participant_lines(db, st, t), agents=rs.agents_status(db, app.runner, st),
-                      done=done, states=m.PARTICIPANT_STATES)
+                      done=done, states=m.PARTICIPANT_STATES, statuses=pop.STATUSES, labels=pop.LABELS,
+                      pilot_link=rs.pilot_link(db, st))
 
 
 @router.post("/studies/{study_id}/open")
@@ -161,8 +163,9 @@ def participant_page(request: Request, pid: int, st: RStudy, s: Researcher, app:
     with app.db.read() as db:
         p = _participant(db, st, pid)
         plays = sorted(p.plays, key=lambda x: x.ordinal)
-        return render(request, "participant.html", s, st=st, p=p, line=rs.participant_line(p, t), plays=plays,
-                      events=rs.events_of(db, p), done=done, time_used=stats.time_used_s)
+        return render(request, "participant.html", s, st=st, p=p, line=rs.participant_line(db, st, p, t), plays=plays,
+                      events=rs.events_of(db, p), done=done, time_used=stats.time_used_s,
+                      numbers=scored_numbers(p), questions=rs.questionnaire_rows(st, p))
 
 
 @router.post("/studies/{study_id}/participants/{pid}/withdraw")
@@ -171,7 +174,7 @@ async def withdraw_participant(request: Request, pid: int, st: RStudy, s: Resear
 
     def work():
         with app.db.write() as db:
-            return rs.withdraw(db, _participant(db, st, pid), t)
+            return rs.withdraw(db, _participant(db, st, pid), t, st)
 
     changed = await run_in_threadpool(work)
     return back(f"/researcher/studies/{st.id}/participants/{pid}", done="withdrawn" if changed else "already")
@@ -230,11 +233,35 @@ def games_page(request: Request, st: RStudy, s: Researcher, app: AppState, diffi
                                         practice == "1")
         names = ar.agent_names(db, st)
         by_agent = {n: ar.stored_plays(db, n, {p.game_key for p in plays}) for n in names}
-        return render(request, "games.html", s, st=st, plays=plays, names=names, by_agent=by_agent,
+        numbers: dict[int, str] = {}
+        for who in {p.participant for p in plays}:
+            numbers.update(scored_numbers(who))
+        return render(request, "games.html", s, st=st, plays=plays, names=names, by_agent=by_agent, numbers=numbers,
                       people=rs.participant_ids(db, st), difficulties=sorted(st.scored_pool), outcomes=OUTCOMES,
                       f={"difficulty": difficulty, "outcome": outcome, "participant": participant,
                          "practice": practice},
                       time_used=stats.time_used_s)
+
+
+def default_agent(names: list[str]) -> str:
+    """The agent a replay compares with first: AiRLoc (a name starting with "airloc"), else the first."""
+    return next((n for n in names if n.lower().startswith("airloc")), names[0] if names else "")
+
+
+def scored_numbers(p: m.Participant | None) -> dict[int, str]:
+    """play id -> the number a researcher sees: scored games 1..n in the order played (as the
+    participant saw "Game k of n"), practice games P1, P2..."""
+    if p is None:
+        return {}
+    out, k, j = {}, 0, 0
+    for x in sorted(p.plays, key=lambda x: x.ordinal):
+        if x.practice:
+            j += 1
+            out[x.id] = f"P{j}"
+        elif x.status != m.RELEASED:
+            k += 1
+            out[x.id] = str(k)
+    return out
 
 
 def _human_play(db, st: LoadedStudy, play_id: int) -> m.Play:
@@ -252,7 +279,7 @@ def replay_page(request: Request, play_id: int, st: RStudy, s: Researcher, app: 
             raise PageError(404, "No such game", f"Study {st.id!r} has no human game #{play_id}.")
         names = ar.agent_names(db, st)
         return render(request, "replay.html", s, st=st, play=p, names=names, agent=agent if agent in names else
-                      (names[0] if names else ""))
+                      default_agent(names), number=scored_numbers(p.participant).get(p.id) if p.participant else None)
 
 
 @router.get("/api/studies/{study_id}/replay/{play_id}")
@@ -263,7 +290,7 @@ def replay_api(play_id: int, st: RStudy, s: Researcher, app: AppState, agent: st
         names = ar.agent_names(db, st)
     if agent and agent not in names:
         raise not_found(f"study {st.id!r} has no agent {agent!r} (agents: {', '.join(names) or 'none'})")
-    name = agent or (names[0] if names else None)
+    name = agent or default_agent(names) or None
     agent_traj = probe = error = None
     if name:
         try:
@@ -299,37 +326,58 @@ def patch_image(play_id: int, row: int, col: int, st: RStudy, s: Researcher, app
 
 # -- the comparison ------------------------------------------------------------------------------
 
-def _report(app, st: LoadedStudy, t: datetime, resamples: int | None, seed: int | None):
+def _selection(participants: str, pilot: int, withdrawn: int = 0) -> pop.Selection:
+    if participants not in ("completed", "all"):
+        raise ApiError(422, "invalid_request", "participants must be 'completed' (the default) or 'all'")
+    return pop.Selection(participants, include_withdrawn=bool(withdrawn), include_pilot=bool(pilot))
+
+
+def _report(app, st: LoadedStudy, t: datetime, resamples: int | None, seed: int | None,
+            sel: pop.Selection | None = None, abandoned: int = 0):
     n = 2000 if resamples is None else resamples
     if not 0 <= n <= MAX_RESAMPLES:
         raise ApiError(422, "invalid_request", f"resamples must lie in 0..{MAX_RESAMPLES}")
     with app.db.read() as db:
-        data = stats.load(db, st)
+        data = stats.load(db, st, sel, t, include_abandoned=bool(abandoned))
     return stats.report(data, n, 0 if seed is None else seed, t)
+
+
+def _options(**given) -> dict:
+    """The page's query options that differ from the defaults (kept in its links)."""
+    defaults = {"resamples": None, "seed": None, "participants": "completed", "pilot": 0, "abandoned": 0}
+    return {k: v for k, v in given.items() if v != defaults[k]}
 
 
 @router.get("/studies/{study_id}/stats", response_class=HTMLResponse)
 def stats_page(request: Request, st: RStudy, s: Researcher, app: AppState, t: Now, resamples: int | None = None,
-               seed: int | None = None):
-    rep = _report(app, st, t, resamples, seed)
+               seed: int | None = None, participants: str = "completed", pilot: int = 0, abandoned: int = 0):
+    rep = _report(app, st, t, resamples, seed, _selection(participants, pilot), abandoned)
     missing = [r for r in rep["same_games"][1:] if r["coverage"][0] < r["coverage"][1]]
     missing += [r for r in rep["eval_list"]["rows"] if r["coverage"][0] < r["coverage"][1]]
     if missing:
         app.runner.ensure_study(st)     # the page reloads itself until they are in
     header, drows = stats.difficulty_rows(rep)
-    q = urlencode({k: v for k, v in (("resamples", resamples), ("seed", seed)) if v is not None})
-    return render(request, "stats.html", s, st=st, rep=rep, main=stats.main_rows(rep), main_header=stats.MAIN_HEADER,
-                  paired=stats.paired_rows(rep), paired_header=stats.PAIRED_HEADER, d_header=header, d_rows=drows,
+    opts = _options(resamples=resamples, seed=seed, participants=participants, pilot=pilot, abandoned=abandoned)
+    q = urlencode(opts)
+    main_header, main = stats.main_table(rep)
+    paired_header, paired = stats.paired_table(rep)
+    toggle = {**opts, "participants": "completed" if participants == "all" else "all"}
+    return render(request, "stats.html", s, st=st, rep=rep, main=main, main_header=main_header,
+                  paired=paired if len(rep["same_games"]) > 1 else [], paired_header=paired_header,
+                  d_header=header, d_rows=drows,
                   eval_rows=stats.eval_rows(rep), eval_header=stats.EVAL_HEADER, pending=bool(missing),
-                  query=("?" + q) if q else "", amp=("&" + q) if q else "")
+                  query=("?" + q) if q else "", amp=("&" + q) if q else "", selection=stats.selection_text(rep),
+                  small_sample=stats.small_sample_text(rep), participants=participants,
+                  toggle="?" + urlencode({k: v for k, v in toggle.items() if k != "participants" or v == "all"}),
+                  fig_query=urlencode({k: v for k, v in opts.items() if k in ("participants", "pilot", "abandoned")}))
 
 
 @router.get("/studies/{study_id}/report.{fmt}")
 def report_file(fmt: str, st: RStudy, s: Researcher, app: AppState, t: Now, resamples: int | None = None,
-                seed: int | None = None):
+                seed: int | None = None, participants: str = "completed", pilot: int = 0, abandoned: int = 0):
     if fmt not in ("json", "md"):
         raise not_found("reports are report.json or report.md")
-    rep = _report(app, st, t, resamples, seed)
+    rep = _report(app, st, t, resamples, seed, _selection(participants, pilot), abandoned)
     disp = {"content-disposition": f'attachment; filename="{st.id}-report.{fmt}"'}
     if fmt == "json":
         return JSONResponse(rep, headers=disp)
@@ -337,10 +385,11 @@ def report_file(fmt: str, st: RStudy, s: Researcher, app: AppState, t: Now, resa
 
 
 @router.get("/studies/{study_id}/figures/{name}")
-def figure(name: str, st: RStudy, s: Researcher, app: AppState, t: Now, seed: int | None = None, download: int = 0):
+def figure(name: str, st: RStudy, s: Researcher, app: AppState, t: Now, seed: int | None = None, download: int = 0,
+           participants: str = "completed", pilot: int = 0, abandoned: int = 0):
     if name not in FIGURES:
         raise not_found(f"figures are {', '.join(FIGURES)}")
-    rep = _report(app, st, t, 0, seed)      # the figure needs no bootstrap
+    rep = _report(app, st, t, 0, seed, _selection(participants, pilot), abandoned)      # the figure needs no bootstrap
     with tempfile.TemporaryDirectory() as tmp:
         made = stats.figures(rep, Path(tmp))
         if name not in made:
@@ -356,18 +405,23 @@ def figure(name: str, st: RStudy, s: Researcher, app: AppState, t: Now, seed: in
 
 @router.get("/studies/{study_id}/export", response_class=HTMLResponse)
 def export_page(request: Request, st: RStudy, s: Researcher):
-    return render(request, "export.html", s, st=st, files=ex.FILES, schemas=ex.SCHEMAS)
+    return render(request, "export.html", s, st=st, files=ex.ALL_FILES, schemas=ex.SCHEMAS, described=ex.DESCRIBED)
 
 
 @router.get("/studies/{study_id}/export/{name}")
-def export_file(name: str, st: RStudy, s: Researcher, app: AppState, practice: int = 0, withdrawn: int = 0):
-    opts = ex.ExportOptions(include_practice=bool(practice), include_withdrawn=bool(withdrawn))
-    if name != "all.zip" and name not in ex.FILES:
-        raise not_found(f"exports are {', '.join(ex.FILES)} and all.zip")
+def export_file(name: str, st: RStudy, s: Researcher, app: AppState, t: Now, practice: int = 0, withdrawn: int = 0,
+                participants: str = "completed", pilot: int = 0):
+    sel = _selection(participants, pilot, withdrawn)
+    opts = ex.ExportOptions(include_practice=bool(practice), include_withdrawn=bool(withdrawn),
+                            participants=sel.participants, include_pilot=sel.include_pilot)
+    if name != "all.zip" and name not in ex.ALL_FILES:
+        raise not_found(f"exports are {', '.join(ex.ALL_FILES)} and all.zip")
     with app.db.read() as db:
-        files = ex.csv_files(db, st, opts)
+        files = ex.csv_files(db, st, opts, t)
+    tag = ex.selection_tag(opts)
     if name == "all.zip":
         return Response(ex.zip_bytes(files, f"{st.id}-export"), media_type="application/zip",
-                        headers={"content-disposition": f'attachment; filename="{st.id}-export.zip"'})
-    return Response(files[name].encode("utf-8"), media_type="text/csv; charset=utf-8",
-                    headers={"content-disposition": f'attachment; filename="{st.id}-{name}"'})
+                        headers={"content-disposition": f'attachment; filename="{st.id}-export{tag}.zip"'})
+    media = "text/csv; charset=utf-8" if name.endswith(".csv") else "text/plain; charset=utf-8"
+    return Response(files[name].encode("utf-8"), media_type=media,
+                    headers={"content-disposition": f'attachment; filename="{st.id}{tag}-{name}"'})

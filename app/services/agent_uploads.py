@@ -18,7 +18,7 @@ from sqlalchemy.orm import Session
 
 from app import models as m
 from app.db import Database
-from app.services import agent_runner as ar
+from app.services import agent_games as ag
 from app.services.studies import RESERVED_NAMES, LoadedStudy
 from model import checkpoint
 from model.agents import registry
@@ -49,7 +49,7 @@ def _name_free(db: Session, name: str, sha: str, kind: str) -> None:
                           + (" (this very checkpoint)" if same else "; give this one another name"))
 
 
-def add_uploaded_agent(database: Database, runner: ar.AgentRunner, study: LoadedStudy, data: bytes, filename: str,
+def add_uploaded_agent(database: Database, study: LoadedStudy, data: bytes, filename: str,
                        name: str, privileged: bool, uploads_dir: Path, now: datetime) -> m.AgentRecord:
     """Check, keep and record an uploaded agent. The slow part (loading, building, a test game)
     holds no transaction; the record is written in one short write at the end."""
@@ -87,8 +87,8 @@ def add_uploaded_agent(database: Database, runner: ar.AgentRunner, study: Loaded
         if agent.needs_masks and (study.dataset.masks is None or study.dataset.building_class is None):
             raise UploadError(f"{agent.name!r} needs building masks, and dataset {study.dataset.name!r} has none")
         games = study.eval_list()
-        try:     # one game of the study's data, in the worker like all inference
-            runner.submit(lambda: ar.play_game(agent, study, games[0])).result(120)
+        try:     # one game of the study's data, here (this agent object is this request's own)
+            ag.play_game(agent, study, games[0])
         except Exception as e:  # noqa: BLE001 - any failure to play is the reason to refuse it
             raise UploadError(f"{filename}: the agent could not play a game of dataset {study.dataset.name!r} "
                               f"({type(e).__name__}: {e})") from None

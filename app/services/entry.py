@@ -6,6 +6,11 @@ known id never takes over a session by itself. The browser that holds the study'
 on; another browser must give the participant's resume code (shown on the study pages, and
 re-issued by the researcher for someone who lost it). The completion code is shown only to the
 browser holding the cookie.
+
+Before the games a study may ask for a device that meets its rules (reported by the
+instructions page) and a passed comprehension check; after them, a questionnaire before the
+end page. A pilot link (`?pilot=<the study's pilot token>`) flags the participant as a pilot
+run, and works while the study is closed.
 """
 
 from __future__ import annotations
@@ -29,7 +34,7 @@ class Outcome:
 
     url: str | None = None
     cookie: str | None = None
-    page: str | None = None            # consent | closed | declined | resume | invalid
+    page: str | None = None            # consent | closed | declined | resume | invalid (+ template pages)
     text: str = ""
     title: str = ""
     identity: dict | None = None
@@ -44,12 +49,36 @@ def _invalid(e) -> Outcome:
 
 def where_next(s: LoadedStudy, p: m.Participant) -> str:
     if p.state == m.FINISHED:
+        if s.definition.questionnaire.enabled and p.questionnaire_at is None:
+            return f"/s/{s.id}/questionnaire"
         return f"/s/{s.id}/done"
     if p.state == m.WITHDRAWN:
         return f"/s/{s.id}/withdrawn"
     if p.state == m.CONSENTED:
         return f"/s/{s.id}/instructions"
     return f"/s/{s.id}/play"
+
+
+def after_instructions(s: LoadedStudy, p: m.Participant) -> str:
+    """Where the instructions page's Continue leads: the device page, the check, or the games."""
+    what = pp.not_ready(s, p)
+    if what == "device":
+        return f"/s/{s.id}/device" if p.device else f"/s/{s.id}/instructions"
+    if what == "comprehension":
+        return f"/s/{s.id}/check"
+    return f"/s/{s.id}/play"
+
+
+def _pilot(db: Session, s: LoadedStudy, params) -> tuple[bool, Outcome | None]:
+    """(pilot run?, the page refusing a wrong pilot token)."""
+    token = params.get("pilot")
+    if not token:
+        return False, None
+    if not pp.pilot_token_ok(db, s, token):
+        return False, Outcome(page="invalid", title="This pilot link is not valid", status=400,
+                              text="This pilot link is not (or no longer) valid. The researcher's study page "
+                                   "shows the current one.")
+    return True, None
 
 
 def _current(db: Session, s: LoadedStudy, cookies: Mapping[str, str], now: datetime) -> m.Participant | None:
@@ -75,9 +104,13 @@ def entry(database: Database, s: LoadedStudy, cookies, params, now: datetime) ->
             return Outcome(url=where_next(s, p))
         if who.external_id is not None and pp.by_external_id(db, s.id, who.external_id) is not None:
             return Outcome(page="resume", identity=who.form_fields())
-        if _is_closed(db, s):
+        pilot, refused = _pilot(db, s, params)
+        if refused is not None:
+            return refused
+        if _is_closed(db, s) and not pilot:
             return Outcome(page="closed")
-        return Outcome(page="consent", identity=who.form_fields())
+        fields = who.form_fields() | ({"pilot": params.get("pilot")} if pilot else {})
+        return Outcome(page="consent", identity=fields)
 
 
 def consent(database: Database, s: LoadedStudy, cookies, form, now: datetime, user_agent: str | None) -> Outcome:
@@ -100,9 +133,12 @@ def consent(database: Database, s: LoadedStudy, cookies, form, now: datetime, us
                 return Outcome(url=where_next(s, p))             # this browser has joined already
             if who.external_id is not None and pp.by_external_id(db, s.id, who.external_id) is not None:
                 return Outcome(page="resume", identity=who.form_fields())
-            if _is_closed(db, s):
+            pilot, refused = _pilot(db, s, form)
+            if refused is not None:
+                return refused
+            if _is_closed(db, s) and not pilot:
                 return Outcome(page="closed")
-            p, secret, _ = pp.consent(db, s, who, now, user_agent)
+            p, secret, _ = pp.consent(db, s, who, now, user_agent, pilot=pilot)
             return Outcome(url=where_next(s, p), cookie=secret)
     except IntegrityError:      # the same id consented at this moment in another request (PostgreSQL)
         return Outcome(page="resume", identity=who.form_fields())
@@ -140,10 +176,81 @@ def page(database: Database, s: LoadedStudy, cookies, now: datetime, want: str |
         return Outcome(participant=p)
 
 
+def done_page(database: Database, s: LoadedStudy, cookies, now: datetime) -> Outcome:
+    """The end page with the completion code, once every scored game (and the questionnaire) is done."""
+    out = page(database, s, cookies, now, m.FINISHED)
+    if out.participant is not None and where_next(s, out.participant) != f"/s/{s.id}/done":
+        return Outcome(url=where_next(s, out.participant))          # the questionnaire comes first
+    return out
+
+
+def play_page(database: Database, s: LoadedStudy, cookies, now: datetime) -> Outcome:
+    """The game page, for a participant who has done what the study asks before the games."""
+    out = page(database, s, cookies, now)
+    if out.participant is not None and pp.not_ready(s, out.participant):
+        return Outcome(url=after_instructions(s, out.participant))
+    return out
+
+
+def device_page(database: Database, s: LoadedStudy, cookies, now: datetime) -> Outcome:
+    """The polite page for a device that does not meet the study's rules (or the games, if it does)."""
+    out = page(database, s, cookies, now, m.CONSENTED)
+    if out.participant is not None and pp.device_ok(s, out.participant) is not False:
+        return Outcome(url=after_instructions(s, out.participant))
+    return out
+
+
+def comprehension_page(database: Database, s: LoadedStudy, cookies, now: datetime) -> Outcome:
+    out = page(database, s, cookies, now, m.CONSENTED)
+    if out.participant is not None and pp.not_ready(s, out.participant) != "comprehension":
+        return Outcome(url=after_instructions(s, out.participant))
+    return out
+
+
+def comprehension(database: Database, s: LoadedStudy, cookies, answers: list[str | None], now: datetime) -> Outcome:
+    """The answers to the comprehension check: right, on to the games; wrong, back to the instructions."""
+    with database.write() as db:
+        p = _current(db, s, cookies, now)
+        if p is None:
+            return Outcome(url=f"/s/{s.id}")
+        if p.state != m.CONSENTED or pp.not_ready(s, p) != "comprehension":
+            return Outcome(url=where_next(s, p) if p.state != m.CONSENTED else after_instructions(s, p))
+        if pp.check_comprehension(db, s, p, answers, now):
+            return Outcome(url=after_instructions(s, p))
+        return Outcome(url=f"/s/{s.id}/instructions?check=again")
+
+
+def questionnaire_page(database: Database, s: LoadedStudy, cookies, now: datetime) -> Outcome:
+    out = page(database, s, cookies, now, m.FINISHED)
+    p = out.participant
+    if p is not None and (not s.definition.questionnaire.enabled or p.questionnaire_at is not None):
+        return Outcome(url=f"/s/{s.id}/done")
+    return out
+
+
+def questionnaire(database: Database, s: LoadedStudy, cookies, form: dict[str, str | None],
+                  now: datetime) -> tuple[Outcome, dict[str, str]]:
+    """The questionnaire's answers: stored if they are complete (then the end page), else the
+    page again with what is missing (the second value: question id -> problem)."""
+    from app.services import survey
+
+    answers, problems = survey.parse(s.definition.questionnaire, form)
+    with database.write() as db:
+        p = _current(db, s, cookies, now)
+        if p is None:
+            return Outcome(url=f"/s/{s.id}"), {}
+        if p.state != m.FINISHED or not s.definition.questionnaire.enabled or p.questionnaire_at is not None:
+            return Outcome(url=where_next(s, p)), {}
+        if problems:
+            return Outcome(participant=p, status=400), problems
+        pp.save_questionnaire(db, p, answers, now)
+        return Outcome(url=f"/s/{s.id}/done"), {}
+
+
 def withdraw(database: Database, s: LoadedStudy, cookies, now: datetime) -> Outcome:
     with database.write() as db:
         p = _current(db, s, cookies, now)
         if p is None:
             return Outcome(url=f"/s/{s.id}")
-        pp.withdraw(db, p, now)
+        pp.withdraw(db, p, now, s)
         return Outcome(url=where_next(s, p))

@@ -1,11 +1,15 @@
 """CSV exports of a study: moves (one row per move, long format), games (one row per game),
-participants, and a data dictionary describing every column of the three.
+participants, page and study events, questionnaire answers, and a data dictionary describing
+every column of them; `selection.txt` says which participants and games the files hold.
 
 Human and agent rows share one schema (`actor_kind` says which; columns that only one kind
-has are empty for the other). By default practice games and withdrawn participants are left
-out; with `include_practice` / `include_withdrawn` they are kept and flagged (`practice`,
-`participant_state`). Agent rows are the study's agents' games on the humans' games and on
-the study split's evaluation list (`on_human_games` tells them apart).
+has are empty for the other). By default the files hold completed participants only
+(`app.services.population`), and practice games, withdrawn participants and pilot runs are
+left out; with `participants="all"`, `include_practice`, `include_withdrawn` or `include_pilot`
+they are kept and flagged (`participant_status`, `practice`, `participant_state`, `pilot`).
+Abandoned games (the player left mid-game) are exported with `outcome = abandoned` and an
+empty `success`. Agent rows are the study's agents' games on the humans' games and on the
+study split's evaluation list (`on_human_games` tells them apart).
 
 Text that a spreadsheet would run as a formula (a cell starting with = + - @, a tab or a
 carriage return) is written with a leading apostrophe, so it is shown, never evaluated.
@@ -16,6 +20,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import zipfile
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -27,12 +32,15 @@ from sqlalchemy.orm import Session
 
 from app import models as m
 from app.services import agent_runner as ar
+from app.services import population as pop
 from app.services.studies import LoadedStudy
 from model.env.grid import ACTION_NAMES, chebyshev
 from model.io import staged_dir
 
 FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
-FILES = ("moves.csv", "games.csv", "participants.csv", "data_dictionary.csv")
+FILES = ("moves.csv", "games.csv", "participants.csv", "events.csv", "questionnaire.csv", "data_dictionary.csv")
+SELECTION_FILE = "selection.txt"        # beside the CSV files: which participants and games they hold
+ALL_FILES = FILES + (SELECTION_FILE,)
 
 
 def neutralise(v: str) -> str:
@@ -69,6 +77,8 @@ class PlayRow:
     agent: m.AgentRecord | None
     on_human_games: bool
     study_id: str
+    status: str | None = None        # the participant's status (population.STATUSES)
+    number: int | None = None        # scored games: 1..n in the order the participant played them
 
 
 def _time_used(p: m.Play) -> float | None:
@@ -119,6 +129,11 @@ COMMON = [
            "included)", lambda r: r.play.practice),
     Column("participant_state", "string", "human", "the participant's state: consented, practising, playing, "
            "finished, withdrawn, timed_out", lambda r: r.participant.state if r.participant else None),
+    Column("participant_status", "string", "human", "the participant's status: completed, in_progress, returned "
+           "(left before finishing: closed the page), timed_out (unseen for the release time), withdrawn, pilot",
+           lambda r: r.status),
+    Column("pilot", "boolean", "human", "a researcher's pilot run (only exported with pilot runs included)",
+           lambda r: bool(r.participant.pilot) if r.participant else None),
 ]
 
 GAME_COLUMNS = COMMON + [
@@ -134,13 +149,17 @@ GAME_COLUMNS = COMMON + [
     Column("max_moves", "integer", "both", "T: the most moves allowed", lambda r: r.play.game.max_moves),
     Column("time_limit_s", "number", "both", "seconds allowed (humans' clock; agents are not timed out)",
            lambda r: r.play.time_limit_s),
-    Column("ordinal", "integer", "both", "position of the game in the actor's sequence (0 = first)",
-           lambda r: r.play.ordinal),
+    Column("ordinal", "integer", "both", "position of the game in the actor's sequence (0 = first; practice "
+           "games included)", lambda r: r.play.ordinal),
+    Column("game_number", "integer", "human", "scored games: 1..n in the order played, as the participant saw "
+           "\"Game k of n\" (empty for practice games)", lambda r: r.number),
     Column("status", "string", "both", "playing (started, not finished) or finished", lambda r: r.play.status),
-    Column("outcome", "string", "both", "success, out_of_moves or timeout (empty while playing)",
-           lambda r: r.play.outcome),
-    Column("success", "boolean", "both", "the game ended on the goal cell",
-           lambda r: None if r.play.outcome is None else r.play.outcome == "success"),
+    Column("outcome", "string", "both", "success, out_of_moves, timeout (the clock ran out while the participant "
+           "was there) or abandoned (they left mid-game: closed or hid the page, went silent, or withdrew); empty "
+           "while playing", lambda r: r.play.outcome),
+    Column("success", "boolean", "both", "the game ended on the goal cell (empty for abandoned games: neither a "
+           "success nor a failure)",
+           lambda r: None if r.play.outcome in (None, "abandoned") else r.play.outcome == "success"),
     Column("n_moves", "integer", "both", "moves made", lambda r: r.play.n_moves),
     Column("final_row", "integer", "both", "row of the last cell (may lie off the area)", lambda r: _final(r.play)[0]),
     Column("final_col", "integer", "both", "column of the last cell", lambda r: _final(r.play)[1]),
@@ -211,6 +230,11 @@ MOVE_COLUMNS = COMMON + [
 @dataclass
 class PartRow:
     p: m.Participant
+    status: str | None = None
+
+
+def _device(key: str):
+    return lambda r: (r.p.device or {}).get(key)
 
 
 def _scored(p: m.Participant):
@@ -242,6 +266,100 @@ PARTICIPANT_COLUMNS = [
     Column("scored_successes", "integer", "human", "scored games that reached the goal",
            lambda r: sum(1 for x in _scored(r.p) if x.outcome == "success")),
     Column("user_agent", "string", "human", "the browser's User-Agent at consent", lambda r: r.p.user_agent),
+    Column("status", "string", "human", "completed, in_progress, returned (left before finishing: closed or hid "
+           "the page and was unseen for the release time), timed_out (unseen for the release time, no such sign), "
+           "withdrawn, pilot", lambda r: r.status),
+    Column("pilot", "boolean", "human", "a researcher's pilot run (the study's pilot link)", lambda r: bool(r.p.pilot)),
+    Column("scored_abandoned", "integer", "human", "scored games left mid-game (outcome abandoned)",
+           lambda r: sum(1 for x in _scored(r.p) if x.outcome == "abandoned")),
+    Column("scored_timeouts", "integer", "human", "scored games whose clock ran out while the participant was there",
+           lambda r: sum(1 for x in _scored(r.p) if x.outcome == "timeout")),
+    Column("device_viewport_w", "number", "human", "browser window width in CSS px (the instructions page's "
+           "latest device report)", _device("viewport_w")),
+    Column("device_viewport_h", "number", "human", "browser window height in CSS px", _device("viewport_h")),
+    Column("device_screen_w", "number", "human", "screen width in CSS px", _device("screen_w")),
+    Column("device_screen_h", "number", "human", "screen height in CSS px", _device("screen_h")),
+    Column("device_pixel_ratio", "number", "human", "device pixels per CSS px (window.devicePixelRatio)",
+           _device("pixel_ratio")),
+    Column("device_pointer", "string", "human", "primary pointer: fine (mouse, trackpad), coarse (touch) or none",
+           _device("pointer")),
+    Column("device_any_fine_pointer", "boolean", "human", "some pointer is fine (a mouse or trackpad is there)",
+           _device("any_fine_pointer")),
+    Column("device_touch_points", "integer", "human", "touch points the device supports (0: no touch screen)",
+           _device("touch_points")),
+    Column("device_ok", "boolean", "human", "the device met the study's device rules (empty: not reported)",
+           _device("ok")),
+    Column("comprehension_at", "datetime", "human", "comprehension check passed (UTC; empty: not passed or the study "
+           "has none)", lambda r: r.p.comprehension_at),
+    Column("questionnaire_at", "datetime", "human", "questionnaire submitted (UTC); answers in questionnaire.csv",
+           lambda r: r.p.questionnaire_at),
+]
+
+
+@dataclass
+class EventRow:
+    e: m.Event
+    participant: m.Participant
+    status: str | None
+    number: int | None
+
+
+PAGE_KINDS = ("page_load", "reload", "focus_lost", "focus_back", "hidden", "visible", "unload", "game_shown",
+              "result_shown", "device")
+
+EVENT_COLUMNS = [
+    Column("study", "string", "human", "study id", lambda r: r.e.study_id),
+    Column("participant", "string", "human", "the participant's id (= actor in games.csv)",
+           lambda r: r.participant.external_id),
+    Column("participant_status", "string", "human", "the participant's status (as in participants.csv)",
+           lambda r: r.status),
+    Column("event_id", "integer", "human", "the event's row in the database (events.id), in the order stored",
+           lambda r: r.e.id),
+    Column("source", "string", "human", "page (sent by the participant's browser) or server (a step the server "
+           "recorded)", lambda r: "page" if r.e.kind in PAGE_KINDS else "server"),
+    Column("kind", "string", "human", "page: page_load, reload, focus_lost, focus_back, hidden, visible, unload, "
+           "game_shown, result_shown, device; server: consented, resumed, game_started, game_abandoned, "
+           "move_refused_late, scored_started, finished, withdrew, withdrawn_by_researcher, timed_out, "
+           "back_after_timeout, comprehension_passed, comprehension_failed, questionnaire_done, "
+           "practice_discarded, ...", lambda r: r.e.kind),
+    Column("at", "datetime", "human", "server time the event was stored (UTC)", lambda r: r.e.at),
+    Column("client_ms", "number", "human", "page events: the browser's performance.now() when sent",
+           lambda r: r.e.client_ms),
+    Column("play_id", "integer", "human", "the game it happened in (games.csv play_id), if any",
+           lambda r: r.e.play_id),
+    Column("game_number", "integer", "human", "that game's number among the participant's scored games",
+           lambda r: r.number),
+    Column("detail", "string", "human", "what else was recorded, as JSON (e.g. the device report: viewport_w, "
+           "viewport_h, screen_w, screen_h, pixel_ratio, pointer, any_fine_pointer, hover, touch_points, "
+           "orientation, ok, problems)", lambda r: json.dumps(r.e.detail, sort_keys=True) if r.e.detail else None),
+]
+
+
+@dataclass
+class AnswerRow:
+    p: m.Participant
+    status: str | None
+    question: str
+    answer: str | None
+
+
+def _question_text(qid: str) -> str:
+    from app.services import survey
+
+    return survey.QUESTIONS[qid].text if qid in survey.QUESTIONS else qid
+
+
+QUESTIONNAIRE_COLUMNS = [
+    Column("study", "string", "human", "study id", lambda r: r.p.study_id),
+    Column("participant", "string", "human", "the participant's id (= participant in participants.csv)",
+           lambda r: r.p.external_id),
+    Column("participant_status", "string", "human", "the participant's status (as in participants.csv)",
+           lambda r: r.status),
+    Column("question", "string", "human", "age, gender, maps, aerial, games or comments (the study file's "
+           "[questionnaire] keys)", lambda r: r.question),
+    Column("question_text", "string", "human", "the question as shown", lambda r: _question_text(r.question)),
+    Column("answer", "string", "human", "the answer as chosen or typed (empty: not answered)", lambda r: r.answer),
+    Column("answered_at", "datetime", "human", "questionnaire submitted (UTC)", lambda r: r.p.questionnaire_at),
 ]
 
 DICTIONARY_COLUMNS = [
@@ -255,7 +373,9 @@ DICTIONARY_COLUMNS = [
 ]
 
 SCHEMAS = {"moves.csv": MOVE_COLUMNS, "games.csv": GAME_COLUMNS, "participants.csv": PARTICIPANT_COLUMNS,
+           "events.csv": EVENT_COLUMNS, "questionnaire.csv": QUESTIONNAIRE_COLUMNS,
            "data_dictionary.csv": DICTIONARY_COLUMNS}
+DESCRIBED = tuple(f for f in FILES if f != "data_dictionary.csv")      # the files the dictionary describes
 
 
 # -- what is exported --------------------------------------------------------------------------
@@ -264,23 +384,44 @@ SCHEMAS = {"moves.csv": MOVE_COLUMNS, "games.csv": GAME_COLUMNS, "participants.c
 class ExportOptions:
     include_practice: bool = False
     include_withdrawn: bool = False
+    participants: str = "completed"        # completed | all (population.Selection)
+    include_pilot: bool = False
+
+    @property
+    def selection(self) -> pop.Selection:
+        return pop.Selection(self.participants, include_withdrawn=self.include_withdrawn,
+                             include_pilot=self.include_pilot)
 
 
-def participants(db: Session, study: LoadedStudy, opts: ExportOptions) -> list[m.Participant]:
-    q = select(m.Participant).where(m.Participant.study_id == study.id).order_by(m.Participant.id)
-    if not opts.include_withdrawn:
-        q = q.where(m.Participant.state != m.WITHDRAWN)
-    return list(db.scalars(q))
+def _now(now: datetime | None) -> datetime:
+    return now or datetime.now(timezone.utc)
 
 
-def play_rows(db: Session, study: LoadedStudy, opts: ExportOptions) -> list[PlayRow]:
-    people = participants(db, study, opts)
+def members(db: Session, study: LoadedStudy, opts: ExportOptions, now: datetime | None = None) -> list[pop.Member]:
+    kept, _ = pop.selected(db, study, opts.selection, _now(now))
+    return kept
+
+
+def participants(db: Session, study: LoadedStudy, opts: ExportOptions,
+                 now: datetime | None = None) -> list[m.Participant]:
+    return [x.participant for x in members(db, study, opts, now)]
+
+
+def _numbers(p: m.Participant) -> dict[int, int]:
+    scored = sorted((x for x in p.plays if not x.practice and x.status != m.RELEASED), key=lambda x: x.ordinal)
+    return {x.id: i + 1 for i, x in enumerate(scored)}
+
+
+def play_rows(db: Session, study: LoadedStudy, opts: ExportOptions, now: datetime | None = None,
+              people: list[pop.Member] | None = None) -> list[PlayRow]:
+    people = members(db, study, opts, now) if people is None else people
     rows: list[PlayRow] = []
-    for p in people:
+    for x in people:
+        p, numbers = x.participant, _numbers(x.participant)
         for play in sorted(p.plays, key=lambda x: x.ordinal):
             if play.status not in (m.STARTED, m.DONE) or (play.practice and not opts.include_practice):
                 continue
-            rows.append(PlayRow(play, p, None, not play.practice, study.id))
+            rows.append(PlayRow(play, p, None, not play.practice, study.id, x.status, numbers.get(play.id)))
     human_keys = {r.play.game_key for r in rows if not r.play.practice and r.play.status == m.DONE}
     keys = human_keys | ({g.key for g in study.eval_list()} if study.definition.agents.eval_list else set())
     for name in ar.agent_names(db, study):
@@ -290,14 +431,58 @@ def play_rows(db: Session, study: LoadedStudy, opts: ExportOptions) -> list[Play
     return rows
 
 
-def rows_for(db: Session, study: LoadedStudy, opts: ExportOptions) -> dict[str, list]:
-    plays = play_rows(db, study, opts)
+def event_rows(db: Session, people: list[pop.Member], opts: ExportOptions) -> list[EventRow]:
+    by_id = {x.participant.id: x for x in people}
+    if not by_id:
+        return []
+    numbers = {pid: _numbers(x.participant) for pid, x in by_id.items()}
+    practice = {play.id for x in people for play in x.participant.plays if play.practice}
+    out = []
+    for e in db.scalars(select(m.Event).where(m.Event.participant_id.in_(list(by_id))).order_by(m.Event.id)):
+        if e.play_id in practice and not opts.include_practice:
+            continue
+        x = by_id[e.participant_id]
+        out.append(EventRow(e, x.participant, x.status, numbers[e.participant_id].get(e.play_id)))
+    return out
+
+
+def answer_rows(people: list[pop.Member]) -> list[AnswerRow]:
+    return [AnswerRow(x.participant, x.status, q, a) for x in people if x.participant.questionnaire
+            for q, a in x.participant.questionnaire.items()]
+
+
+def rows_for(db: Session, study: LoadedStudy, opts: ExportOptions, now: datetime | None = None) -> dict[str, list]:
+    people = members(db, study, opts, now)
+    plays = play_rows(db, study, opts, now, people)
     return {
         "moves.csv": [MoveRow(r, mv) for r in plays for mv in r.play.moves],
         "games.csv": plays,
-        "participants.csv": [PartRow(p) for p in participants(db, study, opts)],
-        "data_dictionary.csv": [(f, c) for f in FILES[:3] for c in SCHEMAS[f]],
+        "participants.csv": [PartRow(x.participant, x.status) for x in people],
+        "events.csv": event_rows(db, people, opts),
+        "questionnaire.csv": answer_rows(people),
+        "data_dictionary.csv": [(f, c) for f in DESCRIBED for c in SCHEMAS[f]],
     }
+
+
+def selection_text(study: LoadedStudy, opts: ExportOptions) -> str:
+    """selection.txt: which participants and games the files hold (no time in it: the same data
+    gives the same bytes)."""
+    lines = [f"Study {study.id}: {study.definition.title}",
+             opts.selection.describe(),
+             "Practice games: " + ("included (practice = true)" if opts.include_practice else "left out") + ".",
+             "Abandoned games (left mid-game): included, with outcome = abandoned and an empty success; "
+             "the comparison leaves them out of every rate.",
+             "Statuses: completed, in_progress, returned, timed_out, withdrawn, pilot (participants.csv status; "
+             "participant_status in the other files).",
+             "Files: " + ", ".join(FILES) + "; every column is described in data_dictionary.csv."]
+    return "\r\n".join(lines) + "\r\n"
+
+
+def selection_tag(opts: ExportOptions) -> str:
+    """A suffix for download names that says a selection other than the default."""
+    tags = [t for t, on in (("all", opts.participants == "all"), ("withdrawn", opts.include_withdrawn),
+                            ("pilot", opts.include_pilot), ("practice", opts.include_practice)) if on]
+    return "".join(f"-{t}" for t in tags)
 
 
 def write_csv(columns: list[Column], rows: Iterable) -> str:
@@ -309,9 +494,12 @@ def write_csv(columns: list[Column], rows: Iterable) -> str:
     return buf.getvalue()
 
 
-def csv_files(db: Session, study: LoadedStudy, opts: ExportOptions = ExportOptions()) -> dict[str, str]:
-    rows = rows_for(db, study, opts)
-    return {name: write_csv(SCHEMAS[name], rows[name]) for name in FILES}
+def csv_files(db: Session, study: LoadedStudy, opts: ExportOptions = ExportOptions(),
+              now: datetime | None = None) -> dict[str, str]:
+    """Every file of an export, by name: the CSV files and selection.txt."""
+    rows = rows_for(db, study, opts, now)
+    return {**{name: write_csv(SCHEMAS[name], rows[name]) for name in FILES},
+            SELECTION_FILE: selection_text(study, opts)}
 
 
 def zip_bytes(files: dict[str, str], folder: str) -> bytes:

@@ -87,6 +87,9 @@ def page_event(database: Database, s: LoadedStudy, cookies, kind: str, game: str
             play = db.scalar(select(m.Play).where(m.Play.token == game))
             if play is None or play.participant_id != p.id:
                 raise not_found("no such game for this participant")
+        if kind == "device":
+            pp.record_device(db, s, p, detail, now)
+            return
         pp.log(db, p, kind, now, play=play, client_ms=client_ms, detail=detail)
 
 

@@ -2,7 +2,17 @@
 
 The server owns the clock: the deadline is set when the participant starts the game, and a
 move arriving after it is refused and ends the game as timed out. Every move is committed
-before its answer is sent. A move names its step index (0 for the first move): the same step
+before its answer is sent.
+
+Timed out or abandoned: a game whose deadline passes ends as `timeout` only if the participant
+was there when the clock ran out, otherwise as `abandoned` (`present_at_deadline`): they had
+closed the page or put it out of view (`unload`, `hidden`) without coming back before the
+deadline, or nothing at all was heard from their browser within `NEAR_S` of it. The page's
+own countdown asks the server at the deadline, so a participant who is there is heard; the
+sweep decides only once `NEAR_S` has passed, to let that call arrive. A game running when its
+participant withdraws (or is withdrawn) ends as `abandoned` at once.
+
+A move names its step index (0 for the first move): the same step
 sent twice counts once, so a retried request cannot move twice.
 
 What the browser gets (`view`) is what the participant may see: the grid's size, where they
@@ -17,16 +27,20 @@ from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import delete, select, update
 from sqlalchemy.orm import Session
 
 from app import models as m
 from app.errors import ApiError, conflict
 from app.services import participants as pp
-from model.env.grid import N_ACTIONS, PLAYING, TIMEOUT, GameState, Grid
+from model.env.grid import ABANDONED, N_ACTIONS, PLAYING, TIMEOUT, GameState, Grid
 from model.records import GameSpec
 
 GOAL, SEEN = "goal", "seen"
+# A participant heard from within this many seconds of the deadline was there when it ran out.
+NEAR_S = 15.0
+LEAVE_EVENTS = ("unload", "hidden")                                   # the page closed or out of view
+RETURN_EVENTS = ("page_load", "reload", "visible", "focus_back", "game_shown")   # ... and back again
 
 
 def spec_of(play: m.Play) -> GameSpec:
@@ -46,6 +60,8 @@ def state_of(play: m.Play, grid: Grid) -> GameState:
             raise RuntimeError(f"play {play.id} step {mv.step}: stored cells disagree with the rules")
     if play.outcome == TIMEOUT:
         state.time_out()
+    elif play.outcome == ABANDONED:
+        state.abandon()
     return state
 
 
@@ -88,14 +104,100 @@ def _finish(db: Session, play: m.Play, state: GameState, now: datetime) -> None:
         pp.after_play(db, play.participant, now)
 
 
-def expire_if_due(db: Session, play: m.Play, grid: Grid, now: datetime) -> bool:
-    """End a running game whose deadline has passed; True if it did."""
+def present_at_deadline(db: Session, play: m.Play, asked_at: datetime | None = None) -> tuple[bool, str]:
+    """Was the participant there when the game's clock ran out? (yes/no, and why). `asked_at`:
+    the time of the participant's own request that ends the game now, if one does."""
+    deadline, p = play.deadline_at, play.participant
+    if p is None:
+        return True, "no participant"
+    lo, hi = deadline - timedelta(seconds=NEAR_S), deadline + timedelta(seconds=NEAR_S)
+    events = db.execute(select(m.Event.kind, m.Event.at).where(
+        m.Event.participant_id == p.id, m.Event.at >= play.started_at, m.Event.at <= hi)
+        .order_by(m.Event.at, m.Event.id)).all()
+    returns = [mv.server_at for mv in play.moves] + [at for kind, at in events if kind in RETURN_EVENTS]
+    left = [at for kind, at in events if kind in LEAVE_EVENTS and at <= deadline]
+    if left and not any(left[-1] < t <= deadline for t in returns):
+        kind = next(k for k, at in reversed(events) if at == left[-1] and k in LEAVE_EVENTS)
+        return False, f"page {'closed' if kind == 'unload' else 'out of view'} at the deadline"
+    heard = returns + [at for kind, at in events if kind not in LEAVE_EVENTS]
+    if asked_at is not None:
+        heard.append(asked_at)
+    # last_seen_at is written at most every TOUCH_EVERY: it may lag the last request by that much
+    seen = p.last_seen_at + pp.TOUCH_EVERY
+    if p.last_seen_at <= hi:
+        heard.append(seen)
+    if any(lo <= t <= hi for t in heard):
+        return True, "heard near the deadline"
+    return False, f"nothing heard within {NEAR_S:g} s of the deadline"
+
+
+def expire_if_due(db: Session, play: m.Play, grid: Grid, now: datetime, by_participant: bool = True) -> bool:
+    """End a running game whose deadline has passed (as timed out, or abandoned when the
+    participant was not there); True if it did. `by_participant`: `now` is a request of the
+    game's participant; otherwise (the sweep) the game is ended only NEAR_S after its deadline."""
     if play.status != m.STARTED or play.deadline_at is None or now < play.deadline_at:
         return False
+    if not by_participant and now < play.deadline_at + timedelta(seconds=NEAR_S):
+        return False
+    asked = now if by_participant and now <= play.deadline_at + timedelta(seconds=NEAR_S) else None
+    there, why = present_at_deadline(db, play, asked)
     state = state_of(play, grid)
-    state.time_out()
-    _finish(db, play, state, now)
+    if there:
+        state.time_out()
+    else:
+        state.abandon()
+        if play.participant is not None:
+            pp.log(db, play.participant, "game_abandoned", now, play=play, detail={"reason": why})
+    _finish(db, play, state, now if there else play.deadline_at)
     return True
+
+
+def abandon(db: Session, play: m.Play, grid: Grid, now: datetime, reason: str) -> None:
+    """End a running game because its player left it (withdrew, or was withdrawn)."""
+    if play.status != m.STARTED:
+        return
+    state = state_of(play, grid)
+    state.abandon()
+    if play.participant is not None:
+        pp.log(db, play.participant, "game_abandoned", now, play=play, detail={"reason": reason})
+    end = now if play.deadline_at is None else min(now, play.deadline_at)
+    _finish(db, play, state, end)
+
+
+def end_open_games(db: Session, study, p: m.Participant, now: datetime, reason: str) -> None:
+    """A participant leaves the study (withdraws): a running game is abandoned, unstarted scored
+    games go back to the pool, and practice games go if the study does not keep them."""
+    for play in p.plays:
+        if play.status == m.STARTED:
+            abandon(db, play, study.grid, now, reason)
+        elif play.status == m.ASSIGNED and not play.practice:
+            play.status = m.RELEASED
+    discard_practice(db, study, p, now)
+
+
+def discard_practice(db: Session, study, p: m.Participant, now: datetime) -> int:
+    """With `games.store_practice = false`: delete the participant's practice games that are not
+    running (their moves, image tokens and the games; events keep no link to them). Returns how
+    many; a `practice_discarded` event keeps only that number."""
+    if study.definition.games.store_practice:
+        return 0
+    gone = [x for x in p.plays if x.practice and x.status != m.STARTED]
+    if not gone:
+        return 0
+    ids = [x.id for x in gone]
+    db.flush()
+    for x in gone:
+        for mv in list(x.moves):
+            db.expunge(mv)
+        db.expunge(x)
+    quiet = {"synchronize_session": False}
+    db.execute(delete(m.Move).where(m.Move.play_id.in_(ids)), execution_options=quiet)
+    db.execute(delete(m.PatchToken).where(m.PatchToken.play_id.in_(ids)), execution_options=quiet)
+    db.execute(update(m.Event).where(m.Event.play_id.in_(ids)).values(play_id=None), execution_options=quiet)
+    db.execute(delete(m.Play).where(m.Play.id.in_(ids)), execution_options=quiet)
+    db.expire(p, ["plays"])
+    pp.log(db, p, "practice_discarded", now, detail={"games": len(ids)})
+    return len(ids)
 
 
 @dataclass
@@ -124,7 +226,7 @@ def move(db: Session, play: m.Play, grid: Grid, step: int, action: int, reaction
         pp.log(db, play.participant, "move_refused_late", now, play=play,
                detail={"step": step, "action": action, "late_s": round(late, 3)})
         raise conflict("time_up", f"time is up: the move arrived {late:.2f} s after the deadline; "
-                                  f"the game ended as timed out")
+                                  f"the game ended as {'timed out' if play.outcome == TIMEOUT else play.outcome}")
     state = state_of(play, grid)
     if step != state.moves_made:
         raise conflict("wrong_step", f"the next move is step {state.moves_made}, not step {step}")

@@ -111,7 +111,7 @@ def reissue_resume_code(db: Session, p: m.Participant, now: datetime) -> str:
 
 
 def consent(db: Session, study: LoadedStudy, who: Identity, now: datetime,
-            user_agent: str | None = None) -> tuple[m.Participant, str, bool]:
+            user_agent: str | None = None, pilot: bool = False) -> tuple[m.Participant, str, bool]:
     """Join the study (or resume: the same id never starts twice). Returns (participant,
     new cookie secret, resumed). Resuming issues a new secret: the newest browser holds it."""
     secret = secrets.token_urlsafe(32)
@@ -127,10 +127,10 @@ def consent(db: Session, study: LoadedStudy, who: Identity, now: datetime,
                       cookie_hash=hash_secret(secret), state=m.CONSENTED,
                       completion_code=study.definition.completion.code or new_code(),
                       consented_at=now, last_seen_at=now, user_agent=(user_agent or "")[:400] or None,
-                      resume_code=new_code())
+                      resume_code=new_code(), pilot=pilot)
     db.add(p)
     db.flush()
-    log(db, p, "consented", now)
+    log(db, p, "consented", now, detail={"pilot": True} if pilot else None)
     return p, secret, False
 
 
@@ -174,14 +174,111 @@ def require_active(p: m.Participant) -> None:
         raise ApiError(409, "finished", "you have finished this study")
 
 
-def withdraw(db: Session, p: m.Participant, now: datetime) -> None:
+def withdraw(db: Session, p: m.Participant, now: datetime, study: LoadedStudy | None = None) -> None:
+    """The participant leaves: a game they are playing ends as abandoned (given the study), their
+    unstarted scored games go back to the pool."""
+    from app.services import games
+
     if p.state in (m.WITHDRAWN, m.FINISHED):
         return
-    p.state = m.WITHDRAWN
-    for play in p.plays:
-        if play.status == m.ASSIGNED and not play.practice:
-            play.status = m.RELEASED
+    p.state = m.WITHDRAWN           # first: the abandoned game must not finish the participant
     log(db, p, "withdrew", now)
+    if study is not None:
+        games.end_open_games(db, study, p, now, "withdrew")
+    else:
+        for play in p.plays:
+            if play.status == m.ASSIGNED and not play.practice:
+                play.status = m.RELEASED
+
+
+def pilot_token_ok(db: Session, study: LoadedStudy, token: str | None) -> bool:
+    row = db.get(m.Study, study.id)
+    return bool(token and row is not None and row.pilot_token
+                and hmac.compare_digest(token.encode(), row.pilot_token.encode()))
+
+
+# -- the study's options before and after the games (issue 12) ----------------------------------
+
+DEVICE_NUMBERS = ("viewport_w", "viewport_h", "screen_w", "screen_h", "pixel_ratio", "touch_points")
+DEVICE_TEXT = ("pointer", "orientation")
+DEVICE_FLAGS = ("any_fine_pointer", "hover")
+
+
+def device_problems(study: LoadedStudy, d: dict) -> list[str]:
+    """What the study's device rules find wrong with a device report (empty: it meets them)."""
+    rules, out = study.definition.device, []
+    w, h = d.get("viewport_w"), d.get("viewport_h")
+    if rules.min_width and (not isinstance(w, (int, float)) or w < rules.min_width):
+        out.append("narrow")
+    if rules.min_height and (not isinstance(h, (int, float)) or h < rules.min_height):
+        out.append("short")
+    if not rules.touch and not d.get("any_fine_pointer"):
+        out.append("touch")
+    return out
+
+
+def record_device(db: Session, study: LoadedStudy, p: m.Participant, detail: dict | None, now: datetime) -> dict:
+    """The page's device report: kept on the participant (the latest) with the server's verdict,
+    and logged as an event `device`."""
+    d = detail or {}
+    report = {k: d[k] for k in DEVICE_NUMBERS if isinstance(d.get(k), (int, float)) and not isinstance(d.get(k), bool)}
+    report.update({k: str(d[k])[:40] for k in DEVICE_TEXT if isinstance(d.get(k), str)})
+    report.update({k: d[k] for k in DEVICE_FLAGS if isinstance(d.get(k), bool)})
+    problems = device_problems(study, report)
+    p.device = {**report, "ok": not problems, "problems": problems, "at": now.isoformat()}
+    log(db, p, "device", now, detail={**report, "ok": not problems, "problems": ",".join(problems)})
+    return p.device
+
+
+def device_ok(study: LoadedStudy, p: m.Participant) -> bool | None:
+    """Does the participant's device meet the study's rules? None: not reported yet."""
+    if not study.definition.device.has_rules:
+        return True
+    if not p.device:
+        return None
+    return not device_problems(study, p.device)
+
+
+def not_ready(study: LoadedStudy, p: m.Participant) -> str | None:
+    """What a participant who has just consented must still do before the games: "device" (the
+    device rules are not met or not checked), "comprehension" (the check is not passed), or None."""
+    if p.state != m.CONSENTED:
+        return None
+    if not device_ok(study, p):
+        return "device"
+    if study.definition.comprehension.enabled and p.comprehension_at is None:
+        return "comprehension"
+    return None
+
+
+def require_ready(study: LoadedStudy, p: m.Participant) -> None:
+    what = not_ready(study, p)
+    if what == "device":
+        raise ApiError(409, "device_not_suitable", "this device does not meet the study's requirements")
+    if what == "comprehension":
+        raise ApiError(409, "comprehension_needed", "answer the questions after the instructions first")
+
+
+def check_comprehension(db: Session, study: LoadedStudy, p: m.Participant, answers: list[str | None],
+                        now: datetime) -> bool:
+    """Mark the comprehension check passed if every answer is right; log the attempt either way."""
+    qs = study.definition.comprehension.questions
+    wrong = [i for i, q in enumerate(qs) if (answers[i] if i < len(answers) else None) != q.answer]
+    if wrong:
+        log(db, p, "comprehension_failed", now, detail={"wrong": ",".join(str(i + 1) for i in wrong),
+                                                        **{f"q{i + 1}": (answers[i] or "")[:200]
+                                                           for i in range(len(qs)) if i < len(answers)}})
+        return False
+    if p.comprehension_at is None:
+        p.comprehension_at = now
+    log(db, p, "comprehension_passed", now)
+    return True
+
+
+def save_questionnaire(db: Session, p: m.Participant, answers: dict[str, str | None], now: datetime) -> None:
+    p.questionnaire = answers
+    p.questionnaire_at = now
+    log(db, p, "questionnaire_done", now, detail={"answered": sum(v not in (None, "") for v in answers.values())})
 
 
 def after_play(db: Session, p: m.Participant, now: datetime) -> None:

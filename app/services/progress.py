@@ -62,6 +62,7 @@ def session_view(db: Session, study: LoadedStudy, p: m.Participant, now: datetim
 
 def begin_practice(db: Session, study: LoadedStudy, p: m.Participant, now: datetime) -> m.Play:
     pp.require_active(p)
+    pp.require_ready(study, p)
     if p.state == m.PLAYING:
         raise conflict("practice_over", "practice is over once the scored games have begun")
     play = current(db, study, p, now)
@@ -81,11 +82,13 @@ def begin_scored(db: Session, study: LoadedStudy, p: m.Participant, now: datetim
     pp.require_active(p)
     if p.state == m.PLAYING:
         return                          # already begun: nothing changes
+    pp.require_ready(study, p)
     running = current(db, study, p, now)
     if running is not None and running.status == m.STARTED:
         raise conflict("game_running", "finish the current practice game first")
     for x in open_plays(p):            # an unstarted practice game is dropped
         x.status = m.RELEASED
+    games.discard_practice(db, study, p, now)     # (a study that does not keep practice games)
     p.state, p.scored_started_at = m.PLAYING, now
     assignment.assign_scored(db, study, p, now)
     pp.log(db, p, "scored_started", now)

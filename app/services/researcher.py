@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session
 
 from app import models as m
 from app.services import participants as pp
+from app.services import population as pop
 from app.services.studies import LoadedStudy
 
 ONLINE_WITHIN = timedelta(minutes=2)
@@ -38,46 +39,77 @@ class ParticipantLine:
     scored_done: int
     successes: int
     playing: bool
+    status: str = pop.IN_PROGRESS       # completed | in_progress | returned | timed_out | withdrawn | pilot
+    base_status: str = pop.IN_PROGRESS  # the status without the pilot flag
+    pilot: bool = False
+    abandoned: int = 0                  # scored games left mid-game
 
 
-def participant_line(p: m.Participant, now: datetime) -> ParticipantLine:
+def participant_line(db: Session, study: LoadedStudy, p: m.Participant, now: datetime,
+                     last_page_event: str | None = None) -> ParticipantLine:
+    """One participant as the researcher pages list them (`last_page_event`: "" for none, None:
+    look it up)."""
+    if last_page_event is None:
+        last_page_event = pop.last_page_events(db, study.id, [p.id]).get(p.id)
     scored = [x for x in p.plays if not x.practice and x.status != m.RELEASED]
+    active = p.state in pp.ACTIVE
+    base = pop.base_status(study, p, now, last_page_event or None)
     return ParticipantLine(
         p.id, p.external_id, p.id_source, p.state, p.consented_at, p.last_seen_at,
-        p.state in pp.ACTIVE and now - p.last_seen_at <= ONLINE_WITHIN,
+        active and now - p.last_seen_at <= ONLINE_WITHIN,
         sum(1 for x in p.plays if x.practice and x.status == m.DONE), len(scored),
         sum(1 for x in scored if x.status == m.DONE), sum(1 for x in scored if x.outcome == "success"),
-        any(x.status == m.STARTED for x in p.plays))
+        active and any(x.status == m.STARTED for x in p.plays),        # a withdrawn participant is in no game
+        pop.PILOT if p.pilot else base, base, bool(p.pilot), sum(1 for x in scored if x.outcome == "abandoned"))
 
 
 def participant_lines(db: Session, study: LoadedStudy, now: datetime) -> list[ParticipantLine]:
     ps = db.scalars(select(m.Participant).where(m.Participant.study_id == study.id).order_by(m.Participant.id))
-    return [participant_line(p, now) for p in ps]
+    last = pop.last_page_events(db, study.id)
+    return [participant_line(db, study, p, now, last.get(p.id, "")) for p in ps]
 
 
 def progress(db: Session, study: LoadedStudy, now: datetime) -> dict:
     """Counts for the dashboard (JSON-able; the page polls it)."""
     lines = participant_lines(db, study, now)
     states = Counter(x.state for x in lines)
+    statuses = Counter(x.status for x in lines)
     row = db.get(m.Study, study.id)
     pool = [g.key for d in study.scored_pool.values() for g in d]
     finished = db.execute(
         select(m.Play.game_key, m.Play.outcome).join(m.Participant, m.Play.participant_id == m.Participant.id)
         .where(m.Play.study_id == study.id, m.Play.actor_kind == m.HUMAN, m.Play.practice.is_(False),
-               m.Play.status == m.DONE, m.Participant.state != m.WITHDRAWN)).all()
+               m.Play.status == m.DONE, m.Participant.state != m.WITHDRAWN, m.Participant.pilot.is_(False))).all()
     refusals = db.scalar(select(func.count()).select_from(m.Refusal).where(m.Refusal.study_id == study.id))
-    kept = [x for x in lines if x.state != m.WITHDRAWN]
+    kept = [x for x in lines if x.state != m.WITHDRAWN and not x.pilot]
     return {
         "study": study.id, "open": bool(row.is_open) if row else None,
         "participants": len(lines), "states": {s: states.get(s, 0) for s in m.PARTICIPANT_STATES},
+        "statuses": {s: statuses.get(s, 0) for s in pop.STATUSES},
         "online": sum(x.online for x in lines), "playing_now": sum(x.playing for x in lines),
         "refusals": refusals,
         "scored_finished": len(finished), "scored_assigned": sum(x.scored_total for x in kept),
         "scored_successes": sum(1 for _, o in finished if o == "success"),
+        "scored_abandoned": sum(1 for _, o in finished if o == "abandoned"),
         "practice_finished": sum(x.practice_done for x in kept),
         "pool_games": len(pool), "pool_played": len({k for k, _ in finished} & set(pool)),
         "at": now.isoformat(),
     }
+
+
+def pilot_link(db: Session, study: LoadedStudy) -> str | None:
+    """The study's pilot entry link (its runs are flagged pilot and left out of every result)."""
+    row = db.get(m.Study, study.id)
+    return f"/s/{study.id}?pilot={row.pilot_token}" if row is not None and row.pilot_token else None
+
+
+def questionnaire_rows(study: LoadedStudy, p: m.Participant) -> list[tuple[str, str | None]]:
+    """(question, answer) of the participant's questionnaire, as asked."""
+    from app.services import survey
+
+    if not p.questionnaire:
+        return []
+    return [(survey.QUESTIONS[k].text if k in survey.QUESTIONS else k, v) for k, v in p.questionnaire.items()]
 
 
 def agents_status(db: Session, runner, study: LoadedStudy) -> list[dict]:
@@ -100,16 +132,22 @@ def get_participant(db: Session, study: LoadedStudy, participant_id: int) -> m.P
     return p if p is not None and p.study_id == study.id else None
 
 
-def withdraw(db: Session, p: m.Participant, now: datetime) -> bool:
-    """Withdraw on the participant's behalf (e.g. they asked by e-mail). False if nothing changed."""
+def withdraw(db: Session, p: m.Participant, now: datetime, study: LoadedStudy | None = None) -> bool:
+    """Withdraw on the participant's behalf (e.g. they asked by e-mail). A game they are playing
+    ends as abandoned (given the study). False if nothing changed."""
+    from app.services import games
+
     if p.state == m.WITHDRAWN:
         return False
     before = p.state
     p.state = m.WITHDRAWN
-    for play in p.plays:
-        if play.status == m.ASSIGNED and not play.practice:
-            play.status = m.RELEASED
     pp.log(db, p, "withdrawn_by_researcher", now, detail={"state_before": before})
+    if study is not None:
+        games.end_open_games(db, study, p, now, "withdrawn by the researcher")
+    else:
+        for play in p.plays:
+            if play.status == m.ASSIGNED and not play.practice:
+                play.status = m.RELEASED
     return True
 
 

@@ -2,8 +2,11 @@
 the paired tests. Every number comes from game records (`model.records.Trajectory`) through
 `model.eval.metrics` (the evaluation's own definitions), so study and evaluation agree.
 
-What counts: the scored games participants finished (practice games and withdrawn
-participants left out). Each human game is paired with the agent's game of the same key
+What counts: the scored games finished by the participants of the selection
+(`app.services.population.Selection`: completed participants only by default; pilot runs and
+withdrawn participants left out), practice games left out, and abandoned games (the player
+left mid-game) left out of every rate unless asked for (then they count as failures); how many
+were left out, and why, is reported beside the numbers. Each human game is paired with the agent's game of the same key
 (an agent plays a game once; a game played by two participants pairs twice with it).
 
 - Success % with Wilson 95% intervals (`model.eval.metrics.wilson`, scipy's binomtest).
@@ -13,6 +16,9 @@ participants left out). Each human game is paired with the agent's game of the s
 - Bootstrap 95% intervals that resample participants (with all their games):
   `scipy.stats.bootstrap`, percentile method, `n_resamples` resamples from a seeded
   `numpy.random.default_rng(seed)`, for each row's success % and for agent minus humans.
+  Computed always, shown in the tables only from `MIN_BOOTSTRAP_PARTICIPANTS` participants
+  on: with fewer, resampling a handful of people gives intervals narrower than Wilson's that
+  mean little, and a small-sample note says so.
 """
 
 from __future__ import annotations
@@ -20,7 +26,7 @@ from __future__ import annotations
 import warnings
 from collections import defaultdict
 from dataclasses import dataclass, field
-from datetime import datetime
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -30,12 +36,15 @@ from sqlalchemy.orm import Session
 
 from app import models as m
 from app.services import agent_runner as ar
+from app.services import population as pop
 from app.services.records import trajectory
 from app.services.studies import LoadedStudy
 from model.eval.metrics import summarize
 from model.records import Trajectory
+from model.rules import ABANDONED
 
 HUMANS = "humans"
+MIN_BOOTSTRAP_PARTICIPANTS = 10     # fewer: the participant bootstrap is not shown, a small-sample note is
 
 
 @dataclass
@@ -54,6 +63,9 @@ class StudyData:
     agent_games: dict[str, dict[str, Trajectory]]          # agent -> game key -> its game
     eval_keys: list[str]
     excluded: dict = field(default_factory=dict)
+    selection: dict = field(default_factory=dict)       # who counts (population.Selection.to_dict())
+    statuses: dict = field(default_factory=dict)        # every participant of the study by status
+    abandoned_games: int = 0                            # abandoned scored games of the selected participants
 
 
 def time_used_s(play: m.Play) -> float | None:
@@ -63,22 +75,38 @@ def time_used_s(play: m.Play) -> float | None:
     return min(used, play.time_limit_s) if play.time_limit_s else used
 
 
-def load(db: Session, study: LoadedStudy) -> StudyData:
-    plays = db.scalars(select(m.Play).join(m.Participant, m.Play.participant_id == m.Participant.id).where(
+def load(db: Session, study: LoadedStudy, selection: pop.Selection | None = None, now: datetime | None = None,
+         include_abandoned: bool = False) -> StudyData:
+    sel = selection or pop.Selection()
+    kept, left = pop.selected(db, study, sel, now or datetime.now(timezone.utc))
+    ids = [x.participant.id for x in kept]
+    plays = db.scalars(select(m.Play).where(
         m.Play.study_id == study.id, m.Play.actor_kind == m.HUMAN, m.Play.practice.is_(False),
-        m.Play.status == m.DONE, m.Participant.state != m.WITHDRAWN).order_by(m.Play.id)).all()
+        m.Play.status == m.DONE, m.Play.participant_id.in_(ids)).order_by(m.Play.id)).all()
+    abandoned = [p for p in plays if p.outcome == ABANDONED]
+    if not include_abandoned:
+        plays = [p for p in plays if p.outcome != ABANDONED]
     humans = [HumanGame(p.actor, p.id, trajectory(p), time_used_s(p)) for p in plays]
-    withdrawn = db.scalar(select(func.count()).select_from(m.Participant).where(
-        m.Participant.study_id == study.id, m.Participant.state == m.WITHDRAWN))
+    withdrawn = sum(x.base_status == pop.WITHDRAWN and not x.participant.pilot for x in left)
     practice = db.scalar(select(func.count()).select_from(m.Play).where(
         m.Play.study_id == study.id, m.Play.actor_kind == m.HUMAN, m.Play.practice.is_(True),
         m.Play.status == m.DONE))
+    unfinished = [x for x in left if not x.participant.pilot and x.base_status != pop.WITHDRAWN]
+    unfinished_games = db.scalar(select(func.count()).select_from(m.Play).where(
+        m.Play.participant_id.in_([x.participant.id for x in unfinished]), m.Play.practice.is_(False),
+        m.Play.status == m.DONE)) if unfinished else 0
     eval_keys = [g.key for g in study.eval_list()]
     keys = set(eval_keys) | {h.traj.game.key for h in humans}
     names = ar.agent_names(db, study)
     agent_games = {n: {k: trajectory(p) for k, p in ar.stored_plays(db, n, keys).items()} for n in names}
-    return StudyData(study, humans, names, agent_games, eval_keys,
-                     {"withdrawn_participants": withdrawn, "practice_games": practice})
+    excluded = {"withdrawn_participants": withdrawn, "practice_games": practice,
+                "pilot_participants": sum(x.participant.pilot for x in left),
+                "not_completed_participants": len(unfinished), "not_completed_games": unfinished_games,
+                "abandoned_games": 0 if include_abandoned else len(abandoned)}
+    everyone = kept + left
+    return StudyData(study, humans, names, agent_games, eval_keys, excluded,
+                     {**sel.to_dict(), "include_abandoned": include_abandoned},
+                     {st: sum(x.status == st for x in everyone) for st in pop.STATUSES}, len(abandoned))
 
 
 # -- statistics ----------------------------------------------------------------------------------
@@ -173,9 +201,13 @@ def report(data: StudyData, n_resamples: int = 2000, seed: int = 0, now: datetim
                   "split": d.split, "T": d.games.max_moves, "time_limit_s": d.games.time_limit_s,
                   "agents": data.agents},
         "generated_at": (now.isoformat() if now else None),
-        "humans": {"participants": len(set(groups)), "games": len(humans), "excluded": data.excluded},
+        "selection": data.selection,
+        "humans": {"participants": len(set(groups)), "games": len(humans), "excluded": data.excluded,
+                   "abandoned_games": data.abandoned_games, "statuses": data.statuses},
+        "small_sample": len(set(groups)) < MIN_BOOTSTRAP_PARTICIPANTS,
         "bootstrap": {"resamples": n_resamples, "seed": seed, "method": "percentile, resampling participants",
-                      "confidence": 0.95},
+                      "confidence": 0.95, "shown": len(set(groups)) >= MIN_BOOTSTRAP_PARTICIPANTS,
+                      "min_participants": MIN_BOOTSTRAP_PARTICIPANTS},
         "same_games": rows,
         "eval_list": {"games": len(data.eval_keys), "rows": eval_rows},
     }
@@ -215,6 +247,9 @@ def main_rows(rep: dict) -> list[list[str]]:
         s = r["summary"]
         games = str(s["games"]) if r["kind"] == "human" or r["coverage"][0] == r["coverage"][1] \
             else f"{s['games']} of {r['coverage'][1]}"
+        left = rep["humans"].get("excluded", {}).get("abandoned_games", 0)
+        if r["kind"] == "human" and left:
+            games += f" (+{left} abandoned, left out)"
         out.append([r["actor"], games, _f(s["success_pct"]), _ci(s["success_ci95"]), _ci(r["bootstrap_ci95"]),
                     _f(s["step_ratio"], 2), _f(s["steps"], 2), _f(s["residual_distance"], 2),
                     _f(s["ms_per_action"], 0 if r["kind"] == "human" else 2), _f(r["s_per_game"], 2)])
@@ -235,6 +270,53 @@ def paired_rows(rep: dict) -> list[list[str]]:
                     str(v["neither"]), _f(v["humans_success_pct"]), _f(v["agent_success_pct"]),
                     _f(v["difference_pct"]), _ci(v["difference_bootstrap_ci95"]), _p(v["p_value"])])
     return out
+
+
+def _without(header: list[str], rows: list[list[str]], drop: str) -> tuple[list[str], list[list[str]]]:
+    i = header.index(drop)
+    return header[:i] + header[i + 1:], [r[:i] + r[i + 1:] for r in rows]
+
+
+def main_table(rep: dict) -> tuple[list[str], list[list[str]]]:
+    """The main table as shown: the participant bootstrap only when it is meaningful."""
+    if rep.get("bootstrap", {}).get("shown", True):
+        return MAIN_HEADER, main_rows(rep)
+    return _without(MAIN_HEADER, main_rows(rep), "95% CI (bootstrap, participants)")
+
+
+def paired_table(rep: dict) -> tuple[list[str], list[list[str]]]:
+    if rep.get("bootstrap", {}).get("shown", True):
+        return PAIRED_HEADER, paired_rows(rep)
+    return _without(PAIRED_HEADER, paired_rows(rep), "95% CI (bootstrap)")
+
+
+def selection_text(rep: dict) -> str:
+    """Who the numbers are over, and what was left out (every page and file states it)."""
+    sel, hu = rep.get("selection") or {}, rep["humans"]
+    ex = hu["excluded"]
+    out = sel.get("text", "Participants: completed participants only; withdrawn participants and pilot runs "
+                          "left out.")
+    parts = [_n(ex.get("withdrawn_participants", 0), "withdrawn participant"),
+             _n(ex.get("pilot_participants", 0), "pilot run"),
+             _n(ex.get("not_completed_participants", 0), "participant") + " who did not complete ("
+             + _n(ex.get("not_completed_games", 0), "scored game") + ")",
+             _n(ex.get("practice_games", 0), "practice game")]
+    parts = [x for x in parts if not x.startswith("0 ")] or ["nothing else"]
+    if sel.get("include_abandoned"):
+        ab = f"Abandoned games (the player left mid-game) count as failures: {hu.get('abandoned_games', 0)}."
+    else:
+        ab = (f"Abandoned games (the player left mid-game) are left out of every rate: "
+              f"{hu.get('abandoned_games', 0)}.")
+    return f"{out} Left out: {', '.join(parts)}. {ab}"
+
+
+def small_sample_text(rep: dict) -> str | None:
+    n = rep["humans"]["participants"]
+    if not rep.get("small_sample"):
+        return None
+    k = rep.get("bootstrap", {}).get("min_participants", MIN_BOOTSTRAP_PARTICIPANTS)
+    return (f"Small sample: {_n(n, 'participant')} (fewer than {k}). Intervals are wide and rest on few people; "
+            f"the bootstrap over participants is not shown (it needs at least {k} to mean much).")
 
 
 def difficulty_rows(rep: dict) -> tuple[list[str], list[list[str]]]:
@@ -262,28 +344,28 @@ def eval_rows(rep: dict) -> list[list[str]]:
 
 def markdown(rep: dict) -> str:
     st, hu, bs = rep["study"], rep["humans"], rep["bootstrap"]
-    ex = hu["excluded"]
+    note = small_sample_text(rep)
     lines = [f"# Study report: {st['title']} ({st['id']})", "",
              f"Dataset {st['dataset']} (hash `{st['dataset_hash'][:16]}`), {st['split']} split, T = {st['T']}, "
              f"{st['time_limit_s']:g} s per game. {hu['participants']} participant{'s' * (hu['participants'] != 1)}, "
-             f"{hu['games']} scored game{'s' * (hu['games'] != 1)} "
-             f"(left out: {_n(ex.get('withdrawn_participants', 0), 'withdrawn participant')}, "
-             f"{_n(ex.get('practice_games', 0), 'practice game')}).", "",
-             "Success % with its Wilson 95% interval and a bootstrap 95% interval that resamples participants "
-             f"({bs['resamples']} resamples, seed {bs['seed']}, percentile method); step ratio over successful games "
-             "only (Chebyshev distance / moves, in (0, 1], 1 = a shortest path); steps (moves) over all games; "
-             "residual distance (final cell to goal) over "
+             f"{hu['games']} scored game{'s' * (hu['games'] != 1)}.", "",
+             selection_text(rep), "",
+             *([f"**{note}**", ""] if note else []),
+             "Success % with its Wilson 95% interval" + (" and a bootstrap 95% interval that resamples participants "
+             f"({bs['resamples']} resamples, seed {bs['seed']}, percentile method)" if bs.get("shown", True) else "")
+             + "; step ratio over successful games "
+             "only (Chebyshev distance / moves, in (0, 1], 1 = a shortest path); steps (moves) over all games; residual distance (final cell to goal) over "
              "failed games only; ms / action is the human's reaction time or the agent's time to choose; s / game the "
              "time a game took. Agents are scored on the games the humans played, each human game paired with the "
              "agent's game of the same key.", "",
              "## Humans and agents on the same games", ""]
-    lines += _table(MAIN_HEADER, main_rows(rep))
+    lines += _table(*main_table(rep))
     if len(rep["same_games"]) > 1:
         lines += ["", "## Paired comparison with the humans (McNemar's exact test)", "",
                   "Both / Humans only / Agent only / Neither: pairs by who reached the goal. p: two-sided exact "
                   "binomial test of the discordant pairs (McNemar). The interval is a bootstrap over participants "
                   "of agent minus humans, in percentage points.", ""]
-        lines += _table(PAIRED_HEADER, paired_rows(rep))
+        lines += _table(*paired_table(rep))
     header, rows = difficulty_rows(rep)
     lines += ["", "## Success % per difficulty (games)", ""] + _table(header, rows)
     if rep["eval_list"]["rows"]:

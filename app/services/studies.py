@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import secrets
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -143,8 +144,11 @@ def register(db: Session, study: LoadedStudy, now: datetime) -> None:
     row = db.get(m.Study, study.id)
     if row is None:
         db.add(m.Study(id=study.id, title=study.definition.title, definition=spec, definition_sha256=sha,
-                       dataset_hash=study.dataset.hash, is_open=True, created_at=now, updated_at=now))
+                       dataset_hash=study.dataset.hash, is_open=True, created_at=now, updated_at=now,
+                       pilot_token=secrets.token_urlsafe(12)))
     else:
+        if row.pilot_token is None:           # (a study registered before schema version 4)
+            row.pilot_token = secrets.token_urlsafe(12)
         if row.dataset_hash != study.dataset.hash:
             n = db.scalar(select(func.count()).select_from(m.Participant).where(m.Participant.study_id == study.id))
             if n:
