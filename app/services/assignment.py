@@ -46,7 +46,8 @@ def loads(db: Session, study: LoadedStudy) -> Counter:
         select(m.Play.game_key, func.count())
         .join(m.Participant, m.Play.participant_id == m.Participant.id)
         .where(m.Play.study_id == study.id, m.Play.practice.is_(False), m.Play.actor_kind == m.HUMAN,
-               m.Play.status != m.RELEASED, m.Participant.state != m.WITHDRAWN)
+               m.Play.status != m.RELEASED, m.Participant.state != m.WITHDRAWN,
+               m.Participant.pilot.is_(False))     # a pilot run does not use up the study's games
         .group_by(m.Play.game_key))
     return Counter(dict(rows.all()))
 

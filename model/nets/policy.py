@@ -90,14 +90,17 @@ class AirLocPolicy(nn.Module):
         return self.patch_emb(self.prepare(cur, cur_mask), self.prepare(goal, goal_mask))
 
     # -- one move ------------------------------------------------------------------------------
-    def core(self, e: torch.Tensor, l: torch.Tensor, position: torch.Tensor, state=None):
+    def core(self, e: torch.Tensor, l: torch.Tensor, position: torch.Tensor, state=None,
+             position_code: torch.Tensor | None = None):
         """From the embedding (e, l) at `position` to (move logits, head output, new state).
 
-        Takes [B, ...] for one step or [B, T, ...] for whole sequences (training)."""
+        Takes [B, ...] for one step or [B, T, ...] for whole sequences (training).
+        `position_code`: encode(position) computed beforehand (inference caches it per cell);
+        None computes it here."""
         seq = e.dim() == 3
         if not seq and self.cfg.lstm_step == "cell":
             cell_state = None if state is None else (state[0][0], state[1][0])
-            logits, head, cell_state = self.core_step(e, l, position, cell_state)
+            logits, head, cell_state = self.core_step(e, l, position, cell_state, position_code)
             state = None if cell_state is None else (cell_state[0][None], cell_state[1][None])
             return logits, head, state
         if not seq:
@@ -105,7 +108,8 @@ class AirLocPolicy(nn.Module):
         B, T = e.shape[:2]
         x = e
         if self.cfg.use_position:
-            x = x + encode(position.reshape(B * T, 2), self.cfg.position).view(B, T, -1)
+            pe = position_code if position_code is not None else encode(position.reshape(B * T, 2), self.cfg.position)
+            x = x + pe.view(B, T, -1)
         if self.cfg.logits_in_input:
             x = torch.cat([x, l], -1)
         if self.cfg.use_lstm:
@@ -118,15 +122,17 @@ class AirLocPolicy(nn.Module):
             logits, head = logits[:, 0], head[:, 0]
         return logits, head, state
 
-    def core_step(self, e: torch.Tensor, l: torch.Tensor, position: torch.Tensor, state=None):
+    def core_step(self, e: torch.Tensor, l: torch.Tensor, position: torch.Tensor, state=None,
+                  position_code: torch.Tensor | None = None):
         """One move of a batch, as `core` on [B, ...] inputs, with the LSTM cell written out.
 
         The training rollouts' fast path: a fused single-layer LSTM is slow to backpropagate
         one step at a time on a CPU. Same weights and gates as `core` (equal to float rounding);
-        `state` is (h, c), each [B, hidden], or None at the start of a game."""
+        `state` is (h, c), each [B, hidden], or None at the start of a game; `position_code`
+        as in `core`."""
         x = e
         if self.cfg.use_position:
-            x = x + encode(position, self.cfg.position)
+            x = x + (position_code if position_code is not None else encode(position, self.cfg.position))
         if self.cfg.logits_in_input:
             x = torch.cat([x, l], -1)
         if self.cfg.use_lstm:
@@ -149,3 +155,48 @@ class AirLocPolicy(nn.Module):
         e, l = self.embed(cur, goal, cur_mask, goal_mask)
         logits, head, state = self.core(e, l, position, state)
         return logits, state, {"embedder_logits": l, "head": head}
+
+    # -- one game, move by move (inference) --------------------------------------------------------
+    def goal_features(self, goal, goal_mask=None) -> torch.Tensor:
+        """Everything of the embedder that depends on the goal patch alone: the goal branch's
+        first stage (early fusion: the branches meet only after it). Constant over a game, so
+        a player computes it once per game (model/agents/airloc.py)."""
+        return self.patch_emb.goal_double_conv1(self.prepare(goal, goal_mask))
+
+    def step_with_goal(self, cur, goal_s1: torch.Tensor, position, state=None, cur_mask=None,
+                       position_code: torch.Tensor | None = None):
+        """`step` with the goal's features from `goal_features` (and, optionally, the position's
+        code): the same operations on the same values, so the same outputs bit for bit (tested).
+
+        The embedder's layers are called as functions (`_units`), not through their modules: at
+        batch 1 on a CPU the module calls cost about as much as the small convolutions."""
+        emb = self.patch_emb
+        s1 = _units(emb.start_double_conv1, self.prepare(cur, cur_mask))
+        s2 = _units(emb.start_double_conv2, torch.cat([s1, goal_s1], 1))
+        g2 = _units(emb.goal_double_conv2, torch.cat([goal_s1, s1], 1))
+        e = torch.relu(F.linear(torch.cat([s2, g2], 1).flatten(1), emb.fc_int.weight, emb.fc_int.bias))
+        l = F.linear(e, emb.fc_out.weight, emb.fc_out.bias)
+        logits, head, state = self.core(e, l, position, state, position_code)
+        return logits, state, {"embedder_logits": l, "head": head}
+
+
+def _units(double, x: torch.Tensor) -> torch.Tensor:
+    """DoubleUnit.forward (model/nets/embedder.py: conv, ReLU, max-pool, twice) as functions, with
+    the modules' settings and the same values bit for bit (tested), without six module calls."""
+    for unit in (double.block1, double.block2):
+        c = unit.conv
+        x = _relu_max_pool(F.conv2d(x, c.weight, c.bias, c.stride, c.padding, c.dilation, c.groups), unit.pool)
+    return x
+
+
+def _relu_max_pool(y: torch.Tensor, pool: nn.MaxPool2d) -> torch.Tensor:
+    """pool(relu(y)). For the 2x2, stride-2 pool of the embedder (on even sizes): the elementwise
+    maximum of the four strided quarter views, then the ReLU. A maximum picks one of its inputs
+    and the ReLU is monotone, so the values are the same; max_pool2d's CPU kernel tracks the
+    index of each maximum with data-dependent branches and costs 2-6x more at batch 1."""
+    k, s = pool.kernel_size, pool.stride
+    if (k in (2, (2, 2)) and s in (2, (2, 2)) and pool.padding in (0, (0, 0)) and pool.dilation in (1, (1, 1))
+            and not pool.ceil_mode and y.shape[-1] % 2 == 0 and y.shape[-2] % 2 == 0):
+        top = torch.maximum(y[..., 0::2, 0::2], y[..., 0::2, 1::2])
+        return torch.relu_(torch.maximum(top, torch.maximum(y[..., 1::2, 0::2], y[..., 1::2, 1::2])))
+    return F.max_pool2d(torch.relu(y), k, s, pool.padding, pool.dilation, pool.ceil_mode)

@@ -355,7 +355,8 @@
     try { g = await fetchGame(0); } catch (e) { if (e instanceof ApiError) handle(e); return; }
     if (e0 !== epoch || busy || !playing() || game.game !== token) return;
     if (g.status === game.status && g.moves_made === game.moves_made) return startClock(g.time_left_ms);
-    await adopt(g, g.status === "playing" ? SAY.moved : g.outcome === "timeout" ? SAY.slept : SAY.ended);
+    await adopt(g, g.status === "playing" ? SAY.moved : ["timeout", "abandoned"].includes(g.outcome) ? SAY.slept
+      : SAY.ended);
   }
 
   function wake() {
@@ -370,6 +371,7 @@
     $("result-text").textContent = g.outcome === "success"
       ? `You reached the goal in ${moves} and ${plural(g.time_used_s, "second")}.`
       : g.outcome === "timeout" ? `The ${plural(Math.round(g.time_limit_s), "second")} ran out after ${moves}. The goal was not reached.`
+      : g.outcome === "abandoned" ? "This game ended while the page was closed or out of view (or after you withdrew). It is not counted as reached or missed."
       : `You used all ${plural(g.max_moves, "move")} without reaching the goal.`;
     const practice = g.practice;
     $("btn-next").hidden = practice;
