@@ -4,9 +4,11 @@
 
 It plays fixed test games through the same code path evaluation uses (model/agents/play.py:
 patch cut, AirLocAgent.probs + commit) with torch.set_num_threads(1), and reports the agents'
-own per-move think time (what `Step.think_ms` records) plus the policy step alone. The target
-is <= 2 ms per action (the thesis reports 14 ms on a V100). The machine is shared: the load
-average is printed with the numbers.
+own per-move think time (what `Step.think_ms` records) plus the policy step alone, both as a
+player runs it (`step_with_goal`: the goal's features and position codes computed once per
+game, docs/training.md "Inference") and as one full `AirLocPolicy.step` on the pair. The target
+is <= 1 ms per action (the thesis reports 14 ms on a V100). The machine is shared: the load
+averages before and after are in the JSON (os.getloadavg()); compare numbers taken at similar load.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from model.agents.base import GameContext  # noqa: E402
 from model.agents.play import context_for, play  # noqa: E402
 from model.env.grid import Grid  # noqa: E402
 from model.nets.policy import AgentConfig, AirLocPolicy  # noqa: E402
+from model.nets.position import encode  # noqa: E402
 from model.records import GameSpec  # noqa: E402
 
 
@@ -64,6 +67,7 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    load0 = os.getloadavg()
 
     if a.checkpoint:
         agent = AirLocAgent.from_checkpoint(a.checkpoint)
@@ -82,16 +86,23 @@ def main() -> int:
         moves += len(tr.steps)
     wall = time.perf_counter() - t0
 
-    # The policy step alone (embedder on the pair, position code, LSTM, head), batch 1.
+    # The policy step alone (embedder on the pair, position code, LSTM, head), batch 1: as a
+    # player runs it (goal features and position code of the game computed once), and in full.
     pol = agent.policy
     cur, goal, pos = torch.rand(1, 3, 48, 48), torch.rand(1, 3, 48, 48), torch.tensor([[2, 2]])
-    with torch.no_grad():
-        for _ in range(20):
-            pol.step(cur, goal, pos)
-        t = time.perf_counter()
-        for _ in range(500):
-            pol.step(cur, goal, pos)
-        step_ms = (time.perf_counter() - t) / 500 * 1000
+    with torch.inference_mode():
+        goal_s1 = pol.goal_features(goal)
+        code = encode(pos, pol.cfg.position) if pol.cfg.use_position else None
+        timed = {"goal": lambda: pol.step_with_goal(cur, goal_s1, pos, None, None, code),
+                 "full": lambda: pol.step(cur, goal, pos)}
+        step_ms = {}
+        for k, f in timed.items():
+            for _ in range(20):
+                f()
+            t = time.perf_counter()
+            for _ in range(500):
+                f()
+            step_ms[k] = (time.perf_counter() - t) / 500 * 1000
 
     think = np.asarray(think)
     print(json.dumps({
@@ -102,8 +113,10 @@ def main() -> int:
         "ms_per_action_median": round(float(np.median(think)), 3),
         "ms_per_action_p95": round(float(np.percentile(think, 95)), 3),
         "ms_per_action_incl_patch_cut": round(wall / moves * 1000, 3),
-        "ms_policy_step_only": round(step_ms, 3),
-        "target_ms": 2.0,
+        "ms_policy_step_only": round(step_ms["goal"], 3),
+        "ms_policy_full_step_on_the_pair": round(step_ms["full"], 3),
+        "target_ms": 1.0,
+        "load_avg_before_1_5_15": [round(x, 2) for x in load0],
         "load_avg_1_5_15": [round(x, 2) for x in os.getloadavg()],
         "cpu": platform.processor() or platform.machine(), "torch": torch.__version__,
     }, indent=1))

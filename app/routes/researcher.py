@@ -19,7 +19,7 @@ from app import models as m
 from app.deps import AppState, Now
 from app.errors import ApiError, not_found
 from app.researcher_deps import PageError, Researcher, RStudy, checked_form
-from app.services import agent_runner as ar
+from app.services import agent_games as ar
 from app.services import exports as ex
 from app.services import participants as pp
 from app.services import population as pop

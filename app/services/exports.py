@@ -31,7 +31,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app import models as m
-from app.services import agent_runner as ar
+from app.services import agent_games as ar
+from app.services import games
 from app.services import population as pop
 from app.services.studies import LoadedStudy
 from model.env.grid import ACTION_NAMES, chebyshev
@@ -85,10 +86,7 @@ def _time_used(p: m.Play) -> float | None:
     if p.actor_kind == m.AGENT:
         ms = [mv.think_ms for mv in p.moves if mv.think_ms is not None]
         return round(sum(ms) / 1000, 6) if ms else None
-    if p.started_at is None or p.ended_at is None:
-        return None
-    used = (p.ended_at - p.started_at).total_seconds()
-    return min(used, p.time_limit_s) if p.time_limit_s else used
+    return games.time_used_s(p)
 
 
 def _mean(xs) -> float | None:

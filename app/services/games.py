@@ -274,9 +274,17 @@ def view(db: Session, play: m.Play, grid: Grid, now: datetime, scored_index: int
         "outcome": None if state.outcome == PLAYING else state.outcome,
     })
     if play.status == m.DONE:
-        used = (play.ended_at - play.started_at).total_seconds()
-        out["time_used_s"] = round(min(used, play.time_limit_s or used), 1)
+        out["time_used_s"] = round(time_used_s(play), 1)
     return out
+
+
+def time_used_s(play: m.Play) -> float | None:
+    """A human game's time on the clock: start to end, at most the time limit. The one
+    definition the game view, the statistics and the exports use."""
+    if play.started_at is None or play.ended_at is None:
+        return None
+    used = (play.ended_at - play.started_at).total_seconds()
+    return min(used, play.time_limit_s) if play.time_limit_s else used
 
 
 def image_url(token: str) -> str:

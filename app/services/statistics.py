@@ -35,7 +35,8 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app import models as m
-from app.services import agent_runner as ar
+from app.services import agent_games as ar
+from app.services import games
 from app.services import population as pop
 from app.services.records import trajectory
 from app.services.studies import LoadedStudy
@@ -68,11 +69,7 @@ class StudyData:
     abandoned_games: int = 0                            # abandoned scored games of the selected participants
 
 
-def time_used_s(play: m.Play) -> float | None:
-    if play.started_at is None or play.ended_at is None:
-        return None
-    used = (play.ended_at - play.started_at).total_seconds()
-    return min(used, play.time_limit_s) if play.time_limit_s else used
+time_used_s = games.time_used_s      # (the researcher pages call it from here)
 
 
 def load(db: Session, study: LoadedStudy, selection: pop.Selection | None = None, now: datetime | None = None,

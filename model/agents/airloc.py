@@ -4,9 +4,11 @@ One move costs one pass of the policy at batch 1 (benchmarks/inference.py). Two 
 computed once per game instead of at every move, with the same operations on the same values
 (so the probabilities are the same bit for bit, tested):
 - the goal branch's first stage (`AirLocPolicy.goal_features`): the pair embedder fuses its two
-  branches only after their first stage, so that stage of the goal patch is a constant of the game;
+  branches only after their first stage, so that stage of the goal patch is a constant of the game
+  (computed at the first move after `reset`, like the LSTM memory it is per game);
 - the position code of each cell (`encode`), kept per cell.
-Moves run under torch.inference_mode.
+The rest of a move is `AirLocPolicy.step_with_goal` (the embedder's layers as plain functions, the
+2x2 max-pool as a branch-free maximum), under torch.inference_mode.
 """
 
 from __future__ import annotations
@@ -32,10 +34,8 @@ class AirLocAgent(Agent):
         self.meta = meta or {}
         self.off_area_fill = tuple(self.cfg.off_area_fill)
         self.needs_masks = self.cfg.seg == "gt"
-        self._codes: dict[tuple[int, int], torch.Tensor] = {}
+        self._codes: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor | None]] = {}
         self.to(device)
-        self.state = self._pending = None
-        self._goal = self._goal_s1 = None
 
     @classmethod
     def from_checkpoint(cls, path, name: str | None = None, device: str | torch.device = "cpu") -> "AirLocAgent":
@@ -51,46 +51,44 @@ class AirLocAgent(Agent):
         self.device = resolve_device(device)
         self.policy.to(self.device)
         self._codes.clear()
-        self._goal = self._goal_s1 = None
+        self.state = self._pending = self._goal_s1 = None   # a game goes on where it started
         return self
 
     def reset(self, ctx: GameContext, rng: np.random.Generator) -> None:
         super().reset(ctx, rng)
         self.state = None
         self._pending = None
-        self._goal = self._goal_s1 = None   # the goal's features, computed at the game's first move
+        self._goal_s1 = None   # the goal's features, computed at the game's first move
 
     def _tensor(self, a: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(a))[None].to(self.device)
 
     def _goal_features(self, obs: Observation) -> torch.Tensor:
-        """The goal branch's first stage, once per game (again only if the goal patch changes)."""
-        goal = (obs.goal, obs.goal_mask if self.needs_masks else None)
-        if self._goal is None or not all(a is b or (a is not None and b is not None and np.array_equal(a, b))
-                                         for a, b in zip(goal, self._goal)):
-            mask = self._tensor(goal[1]) if self.needs_masks else None
-            self._goal_s1 = self.policy.goal_features(self._tensor(goal[0]), mask)
-            self._goal = tuple(None if a is None else np.array(a, copy=True) for a in goal)
+        """The goal branch's first stage: once per game (the goal does not change within one)."""
+        if self._goal_s1 is None:
+            mask = self._tensor(obs.goal_mask) if self.needs_masks else None
+            self._goal_s1 = self.policy.goal_features(self._tensor(obs.goal), mask)
         return self._goal_s1
 
-    def _position_code(self, position) -> torch.Tensor | None:
-        if not self.cfg.use_position:
-            return None
+    def _position(self, position) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The cell as a [1, 2] tensor and its position code, kept per cell."""
         key = (int(position[0]), int(position[1]))
-        code = self._codes.get(key)
-        if code is None:
+        got = self._codes.get(key)
+        if got is None:
             if len(self._codes) > 4096:
                 self._codes.clear()
-            code = self._codes[key] = encode(torch.tensor([key]), self.cfg.position).to(self.device)
-        return code
+            cell = torch.tensor([key])
+            code = encode(cell, self.cfg.position).to(self.device) if self.cfg.use_position else None
+            got = self._codes[key] = (cell.to(self.device), code)
+        return got
 
     @torch.inference_mode()
     def probs(self, obs: Observation) -> np.ndarray:
         goal_s1 = self._goal_features(obs)
         cur_mask = self._tensor(obs.patch_mask) if self.needs_masks else None
-        position = torch.tensor([obs.position], device=self.device)
-        logits, state, _ = self.policy.step_with_goal(self._tensor(obs.patch), goal_s1, position, self.state,
-                                                      cur_mask, self._position_code(obs.position))
+        cell, code = self._position(obs.position)
+        logits, state, _ = self.policy.step_with_goal(self._tensor(obs.patch), goal_s1, cell, self.state,
+                                                      cur_mask, code)
         self._pending = state
         return torch.softmax(logits[0].double(), -1).cpu().numpy()
 
