@@ -143,6 +143,8 @@ class Play(Base):
     game: Mapped[Game] = relationship()
     participant: Mapped[Participant | None] = relationship(back_populates="plays")
     moves: Mapped[list["Move"]] = relationship(back_populates="play", order_by="Move.step")
+    # the opaque names of the images this play has shown (a move reads and extends them)
+    tokens: Mapped[list["PatchToken"]] = relationship(order_by="PatchToken.token")
 
 
 class Move(Base):

@@ -59,6 +59,7 @@ class Settings(BaseSettings):
     # Torch threads for the agents' worker (0: leave torch's own setting). `airloc serve` uses 1,
     # so inference never takes both cores from the web requests.
     agent_threads: int = Field(0, ge=0, le=64)
+    agent_device: str = Field("cpu", pattern="^(auto|cpu|cuda)$")   # where AiRLoc agents play (AIRLOC_AGENT_DEVICE; model/agents/registry.py reads it)
     # Play the agents' queued games in a thread of the web process (the default). Off
     # (`airloc serve --no-agent-thread`): `airloc worker` processes play them, web workers only serve.
     agent_thread: bool = True

@@ -34,7 +34,7 @@ from model.agents.airloc import AirLocAgent  # noqa: E402
 from model.agents.baselines import Privileged, PrivilegedRandom  # noqa: E402
 from model.agents.play import context_for, play  # noqa: E402
 from model.env.grid import GameState, chebyshev, move  # noqa: E402
-from pgtest import db_url as test_db_url  # noqa: E402
+from pgtest import db_url as new_db_url  # noqa: E402
 
 Z95 = 1.959963984540054
 
@@ -92,7 +92,7 @@ def sim(tmp_path_factory):
     f = tmp / "study.toml"
     f.write_text(study_toml(ds.path, per_difficulty={1: 1, 2: 1, 3: 1, 4: 1}) + agents_toml(specs))
     clock = FakeClock()
-    db_url = test_db_url(tmp, "study.sqlite")
+    db_url = new_db_url(tmp, "study.sqlite")
     app = create_app(Settings(database_url=db_url, studies=[f], researcher_password=TEST_PASSWORD), clock=clock)
     grid = app.state.studies["t"].grid
     rng = np.random.default_rng(7)

@@ -39,7 +39,8 @@ def own_play(db: Session, studies: Mapping[str, LoadedStudy], token: str,
     # FOR UPDATE: on PostgreSQL two tabs' moves on one game run one after the other (SQLite's
     # write transactions already do).
     play = db.scalar(select(m.Play).where(m.Play.token == token).with_for_update(of=m.Play)
-                     .options(joinedload(m.Play.game, innerjoin=True), selectinload(m.Play.moves))) \
+                     .options(joinedload(m.Play.game, innerjoin=True), selectinload(m.Play.moves),
+                              selectinload(m.Play.tokens))) \
         if len(token) <= MAX_TOKEN else None
     if play is None or play.study_id not in studies:
         raise not_found("no such game")

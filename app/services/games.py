@@ -66,13 +66,13 @@ def state_of(play: m.Play, grid: Grid) -> GameState:
 
 
 def _token(db: Session, play: m.Play, role: str, cell) -> str:
-    row = db.scalar(select(m.PatchToken).where(m.PatchToken.play_id == play.id, m.PatchToken.role == role,
-                                               m.PatchToken.row == cell[0], m.PatchToken.col == cell[1]))
-    if row is None:
-        row = m.PatchToken(token=secrets.token_urlsafe(18), play_id=play.id, role=role, row=cell[0], col=cell[1])
-        db.add(row)
-        db.flush()
-    return row.token
+    """The token of `play`'s image of `cell` in `role`, made now if it has none yet."""
+    for t in play.tokens:
+        if (t.role, t.row, t.col) == (role, cell[0], cell[1]):
+            return t.token
+    t = m.PatchToken(token=secrets.token_urlsafe(18), role=role, row=cell[0], col=cell[1])
+    play.tokens.append(t)
+    return t.token
 
 
 def time_left_s(play: m.Play, now: datetime) -> float | None:
@@ -256,7 +256,7 @@ def view(db: Session, play: m.Play, grid: Grid, now: datetime, scored_index: int
         return out
     state = state_of(play, grid)
     tokens, goal = {}, None
-    for t in db.scalars(select(m.PatchToken).where(m.PatchToken.play_id == play.id)):   # one query for all
+    for t in play.tokens:
         if t.role == SEEN:
             tokens[(t.row, t.col)] = t.token
         elif t.role == GOAL:

@@ -15,11 +15,18 @@ A spec is `KIND[:CHECKPOINT][=NAME]`:
 `=NAME` sets the name the agent's games are recorded under (default: from the checkpoint).
 Any agent checkpoint works, including one converted from the original release: it is an
 ordinary "agent" checkpoint. New kinds join through `register_kind`.
+
+Devices: `build(spec, device=...)` places an agent that can move (AirLoc: `AirLocAgent.to`) on
+"cpu", "cuda" or "auto" (model/device.py). Without one, the default device is used: the one
+given to `set_default_device` (`airloc eval --device`), else the AIRLOC_AGENT_DEVICE environment
+variable (the web app's agent_device setting), else "cpu". The Local and Global baselines play
+on the CPU wherever asked (one embedder pass per game or move).
 """
 
 from __future__ import annotations
 
 import hashlib
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -182,8 +189,50 @@ def default_name(spec: AgentSpec) -> str:
     return PRIVILEGED + name if spec.privileged else name
 
 
-def build(spec: AgentSpec | str) -> Agent:
+DEVICE_ENV = "AIRLOC_AGENT_DEVICE"
+_default_device: str | None = None
+
+
+def set_default_device(device: str | None) -> None:
+    """The device `build` places agents on when it is given none (None: back to the environment)."""
+    if device is not None:
+        from model.device import resolve
+
+        resolve(device)          # refuse a device that cannot be used now, not at the first game
+    global _default_device
+    _default_device = device
+
+
+def default_device() -> tuple[str, str]:
+    """(device, where it was set): set_default_device, else $AIRLOC_AGENT_DEVICE, else cpu."""
+    if _default_device is not None:
+        return _default_device, "--device"
+    env = os.environ.get(DEVICE_ENV, "").strip()
+    return (env, DEVICE_ENV) if env else ("cpu", "--device")
+
+
+def place(agent: Agent, device) -> Agent:
+    """`agent` moved to `device` when it can move (it has `to`, or wraps one that has)."""
+    from model.device import resolve
+
+    dev = resolve(device)
+    inner = getattr(agent, "inner", None)
+    target = agent if hasattr(agent, "to") else inner if hasattr(inner, "to") else None
+    if target is not None:
+        target.to(dev)
+    return agent
+
+
+def build(spec: AgentSpec | str, device: str | None = None) -> Agent:
+    """The agent of `spec`, on `device` ("cpu", "cuda", "auto"; None: `default_device()`)."""
     spec = parse_spec(spec) if isinstance(spec, str) else spec
+    if device is None:
+        device, where = default_device()
+    else:
+        where = "--device"
+    from model.device import resolve
+
+    dev = resolve(device, what=where)        # a clear error before any checkpoint is read
     name = spec.name or default_name(spec)
     if spec.privileged:
         from model.agents.baselines import Privileged
@@ -193,7 +242,7 @@ def build(spec: AgentSpec | str) -> Agent:
     else:
         agent = spec.base_kind.build(spec.checkpoint, name)
     agent.name = name
-    return agent
+    return place(agent, dev) if dev.type != "cpu" else agent
 
 
 def expand(specs: list[str | AgentSpec]) -> list[str | AgentSpec]:

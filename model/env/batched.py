@@ -3,6 +3,8 @@
 It follows the same rules as the Gymnasium environment (tested to give identical trajectories
 for identical actions). Patches are gathered from a bank of every area's on-grid patches plus
 one fill patch, so a step is index arithmetic; the pixels are only gathered when asked for.
+Every tensor lives on the bank's device (`bank.to("cuda")` runs the games there); the games
+given to `reset` may come from anywhere and are moved to it.
 """
 
 from __future__ import annotations
@@ -58,22 +60,26 @@ class BatchedEnv:
         self.bank, self.grid, self.max_moves = bank.contiguous(), grid, max_moves
         self.mask_bank = None if mask_bank is None else mask_bank.contiguous()
         self.reward_name = check_reward(reward)
-        self.moves = torch.tensor(ACTIONS, dtype=torch.long)
+        self.device = self.bank.device
+        if self.mask_bank is not None and self.mask_bank.device != self.device:
+            raise ValueError(f"the mask bank is on {self.mask_bank.device}, the patch bank on {self.device}")
+        self.moves = torch.tensor(ACTIONS, dtype=torch.long, device=self.device)
 
     @_one_thread
     def reset(self, area: torch.Tensor, start: torch.Tensor, goal: torch.Tensor,
               flip: torch.Tensor | None = None) -> None:
-        self.area = area.long()
-        self.pos = start.long().clone()
-        self.start = start.long().clone()
-        self.goal = goal.long().clone()
+        dev = self.device
+        self.area = area.long().to(dev)
+        self.pos = start.long().to(dev).clone()
+        self.start = start.long().to(dev).clone()
+        self.goal = goal.long().to(dev).clone()
         B = len(area)
-        self.flip = torch.zeros(B, dtype=torch.long) if flip is None else flip.long()
+        self.flip = torch.zeros(B, dtype=torch.long, device=dev) if flip is None else flip.long().to(dev)
         if len(self.flip) and not bool(((self.flip >= 0) & (self.flip < symmetry.N_SYMMETRIES)).all()):
             raise ValueError(f"flip codes are 0..{symmetry.N_SYMMETRIES - 1}, got {sorted(set(self.flip.tolist()))}")
-        self.t = torch.zeros(B, dtype=torch.long)
-        self.done = torch.zeros(B, dtype=torch.bool)
-        self.success = torch.zeros(B, dtype=torch.bool)
+        self.t = torch.zeros(B, dtype=torch.long, device=dev)
+        self.done = torch.zeros(B, dtype=torch.bool, device=dev)
+        self.success = torch.zeros(B, dtype=torch.bool, device=dev)
         self.difficulty = (self.start - self.goal).abs().max(1).values
         self._flip_groups = None   # episodes by flip code, found on the first gather
 
@@ -119,7 +125,7 @@ class BatchedEnv:
             self._flip_groups = [(sel, f) for sel, f in groups if len(sel)]
         if len(self._flip_groups) == 1 and self._flip_groups[0][1] == 0:
             return torch.index_select(flat, 0, rows).view(-1, *bank.shape[2:])
-        out = torch.empty(len(rows), *bank.shape[2:], dtype=bank.dtype)
+        out = torch.empty(len(rows), *bank.shape[2:], dtype=bank.dtype, device=bank.device)
         for sel, f in self._flip_groups:
             p = torch.index_select(flat, 0, rows[sel]).view(-1, *bank.shape[2:])
             out.index_copy_(0, sel, symmetry.transform(p, f) if f else p)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 
 from model.paths import resolve_dataset, runs_dir
@@ -16,7 +17,28 @@ def _threads(n: int) -> None:
     torch.set_num_threads(n)   # timings per action are for this many cores (1 by default)
 
 
+@contextmanager
+def _device(name: str):
+    """Agents built inside play on `name` (--device; model/device.py): refused at once, with the
+    reason, when it cannot be used."""
+    from model.agents import registry
+
+    before = registry._default_device
+    registry.set_default_device(name)
+    try:
+        yield
+    finally:
+        registry.set_default_device(before)
+
+
 def cmd_eval(a: argparse.Namespace) -> int:
+    if a.list:
+        return _eval(a)
+    with _device(a.device):
+        return _eval(a)
+
+
+def _eval(a: argparse.Namespace) -> int:
     if a.list:
         from model.agents.registry import committed_checkpoints, offered_specs
 
@@ -105,7 +127,7 @@ def cmd_first_step(a: argparse.Namespace) -> int:
 
     _threads(a.threads)
     ds = PreparedDataset.open(resolve_dataset(a.dataset))
-    agent = build(a.agent)
+    agent = build(a.agent, device=a.device)
     start = tuple(a.start)
     probs = first_step_probs(agent, ds, a.split, start, progress=not a.quiet)
     out = Path(a.out) if a.out else runs_dir() / "inspect" / f"first-step-{agent.name}-{ds.name}-{a.split}.png"
@@ -163,6 +185,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", help="output folder (default runs/eval/<dataset>-<split>)")
     p.add_argument("--overwrite", action="store_true", help="redo runs already in --out")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: timings are per core)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="cpu",
+                   help="where the AiRLoc agents play: cpu (default; the published numbers), cuda, or auto (cuda "
+                        "when there is one). The Local and Global baselines play on the CPU")
     p.add_argument("--list", action="store_true", help="list committed checkpoints and agent specs, then exit")
     p.add_argument("--json", action="store_true", help="print eval.json instead of the Markdown table")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -193,6 +218,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--out", help="PNG path")
     q.add_argument("--json", action="store_true", help="also write the probabilities beside the PNG")
     q.add_argument("--threads", type=int, default=1)
+    q.add_argument("--device", choices=["auto", "cpu", "cuda"], default="cpu", help="where an AiRLoc agent plays")
     q.add_argument("--quiet", action="store_true")
     q.set_defaults(func=cmd_first_step)
 

@@ -63,9 +63,9 @@ def frequencies(half: int, rate: float = 0.01, freq: str = "exp", base: float = 
 
 
 def encode_axis(idx: torch.Tensor, half: int, rate: float, freq_form: str = "exp", base: float = 100.0) -> torch.Tensor:
-    freq = frequencies(half, rate, freq_form, base)
+    freq = frequencies(half, rate, freq_form, base).to(idx.device)
     ang = idx.float()[:, None] * freq[None]
-    out = torch.empty(len(idx), half)
+    out = torch.empty(len(idx), half, device=idx.device)
     out[:, 0::2] = torch.sin(ang)
     out[:, 1::2] = torch.cos(ang)
     return out

@@ -8,12 +8,17 @@ indices. Early fusion keeps this cheap: stage 1 runs once per patch, only stage 
 
 For 153 areas x 4 flips x 26 x 25 pairs that is ~400k pairs (~420 MB in float32), built in
 about a minute on two cores; REINFORCE then runs only the LSTM and the head.
+
+The cache is computed on the policy's device, kept in the file on the CPU, and moved to the
+device it is used on. Runs started together (airloc train agent --seeds) that share an embedder
+build it once: the first takes a lock on the file's name, the others wait and read it.
 """
 
 from __future__ import annotations
 
 import hashlib
 import io
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,31 +48,37 @@ class EmbeddingCache:
     def nbytes(self) -> int:
         return self.hidden.numel() * self.hidden.element_size() + self.logits.numel() * self.logits.element_size()
 
+    def to(self, device) -> "EmbeddingCache":
+        return EmbeddingCache(self.hidden.to(device), self.logits.to(device))
+
 
 @torch.no_grad()
 def build_cache(policy: AirLocPolicy, bank: torch.Tensor, mask_bank: torch.Tensor | None = None,
                 flips: int = 4, progress: bool = True) -> EmbeddingCache:
     """(hidden, logits) of policy's embedder for every (current bank index, goal cell) pair of
-    every area in `bank` ([N, n_cells + 1, 3, P, P], see model/env/batched.py) and flip code < flips."""
+    every area in `bank` ([N, n_cells + 1, 3, P, P], see model/env/batched.py) and flip code < flips.
+    Computed on the policy's device (the banks are moved there, area by area); the cache itself is
+    on the CPU."""
     was_training = policy.training
     policy.eval()
+    dev = next(policy.parameters()).device
     N, n1 = bank.shape[:2]
     n = n1 - 1
     emb = policy.patch_emb
-    cur_i = torch.arange(n1).repeat_interleave(n)     # pair k = (cur_i[k], goal_i[k]), row-major in (cur, goal)
-    goal_i = torch.arange(n).repeat(n1)
+    cur_i = torch.arange(n1, device=dev).repeat_interleave(n)   # pair k = (cur_i[k], goal_i[k]), row-major in (cur, goal)
+    goal_i = torch.arange(n, device=dev).repeat(n1)
     hidden = torch.empty(N, flips, n1, n, emb.cfg.latent)
     logits = torch.empty(N, flips, n1, n, emb.cfg.n_out)
     for a in tqdm(range(N), desc="cache embeddings", disable=not progress, unit="area"):
         for f in range(flips):
-            raw = flip_patches(bank[a], f)
-            m = flip_patches(mask_bank[a], f) if mask_bank is not None else None
+            raw = flip_patches(bank[a].to(dev), f)
+            m = flip_patches(mask_bank[a].to(dev), f) if mask_bank is not None else None
             x = policy.prepare(raw, m)
             s1c, s1g = emb.stage1(x, x[:n])
             cl = torch.channels_last   # 2-3x faster convolutions on a CPU; same values to rounding
             h, lg = emb.fuse(s1c[cur_i].contiguous(memory_format=cl), s1g[goal_i].contiguous(memory_format=cl))
-            hidden[a, f] = h.view(n1, n, -1)
-            logits[a, f] = lg.view(n1, n, -1)
+            hidden[a, f].copy_(h.view(n1, n, -1))
+            logits[a, f].copy_(lg.view(n1, n, -1))
     policy.train(was_training)
     return EmbeddingCache(hidden, logits)
 
@@ -78,29 +89,53 @@ def cache_key(policy: AirLocPolicy, bank: torch.Tensor, mask_bank: torch.Tensor 
     h = hashlib.sha256()
     c = policy.cfg
     h.update(repr((c.norm_mean, c.norm_std, c.seg, c.use_rgb, c.embedder, c.unet, flips)).encode())
+    dev = next(policy.parameters()).device
+    if dev.type != "cpu":   # other kernels round otherwise: a GPU-built cache is not a CPU run's
+        h.update(dev.type.encode())
     tensors = [bank] + ([mask_bank] if mask_bank is not None else [])
     sd = policy.state_dict()
     tensors += [sd[k] for k in sorted(sd) if k.startswith(("patch_emb.", "seg_net."))]
     for t in tensors:
         h.update(str(tuple(t.shape)).encode())
-        h.update(t.detach().contiguous().numpy().tobytes())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
     return h.hexdigest()[:24]
+
+
+@contextmanager
+def _exclusive(path: Path):
+    """Hold an exclusive lock named after `path` (a `.lock` file beside it; where the platform
+    has no flock, nothing is locked and concurrent runs each build their own copy)."""
+    try:
+        import fcntl
+    except ImportError:     # not POSIX
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_name(path.name + ".lock"), "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
 
 
 def cached_embeddings(policy: AirLocPolicy, bank: torch.Tensor, mask_bank: torch.Tensor | None, flips: int,
                       folder: Path | None, progress: bool = True) -> EmbeddingCache:
-    """build_cache, kept in `folder` (e.g. runs/cache) so that runs sharing an embedder share it."""
+    """build_cache, kept in `folder` (e.g. runs/cache) so that runs sharing an embedder share it;
+    on the policy's device."""
+    dev = next(policy.parameters()).device
     if folder is None:
-        return build_cache(policy, bank, mask_bank, flips, progress)
+        return build_cache(policy, bank, mask_bank, flips, progress).to(dev)
     path = Path(folder) / f"embeddings-{cache_key(policy, bank, mask_bank, flips)}.pt"
-    if path.exists():
-        d = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-        return EmbeddingCache(d["hidden"], d["logits"])
-    cache = build_cache(policy, bank, mask_bank, flips, progress)
-    buf = io.BytesIO()
-    torch.save({"hidden": cache.hidden, "logits": cache.logits}, buf)
-    atomic_write_bytes(path, buf.getvalue())
-    return cache
+    with _exclusive(path):
+        if path.exists():
+            d = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+            return EmbeddingCache(d["hidden"], d["logits"]).to(dev)
+        cache = build_cache(policy, bank, mask_bank, flips, progress)
+        buf = io.BytesIO()
+        torch.save({"hidden": cache.hidden, "logits": cache.logits}, buf)
+        atomic_write_bytes(path, buf.getvalue())
+    return cache.to(dev)
 
 
 class CachedEmbedder:

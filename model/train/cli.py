@@ -141,3 +141,32 @@ def from_namespace(cls, ns: argparse.Namespace):
         return make_args(cls, explicit)
     return cls(**explicit)
 
+
+
+def to_argv(cls, values: dict) -> list[str]:
+    """The command-line arguments that parse back (with `add_arguments(parser, cls)` and
+    `from_namespace`) to the fields in `values` (e.g. `given(cls, ns)`, with some changed):
+    the first required field positional, every other as --option=value, a bool as the flag of
+    its switch that sets that value. Fields not in `values` are left out (their default, or the
+    preset's, applies)."""
+    hints = typing.get_type_hints(cls)
+    positional, options = [], []
+    for f in dataclasses.fields(cls):
+        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        if f.name not in values:
+            if required:
+                raise ValueError(f"{cls.__name__}.{f.name} is required")
+            continue
+        v = values[f.name]
+        flag = f.metadata.get("flag")
+        if hints[f.name] is bool:
+            default = f.default
+            flag = flag or (f"--no-{f.name.replace('_', '-')}" if default else _option(f.name))
+            options.append(flag if bool(v) != default else opposite(flag))
+            continue
+        text = repr(v) if isinstance(v, float) else str(v)
+        if required and not positional:
+            positional.append(text)
+        else:
+            options.append(f"{flag or _option(f.name)}={text}")
+    return positional + options

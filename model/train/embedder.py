@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from model import checkpoint
 from model.data.dataset import PreparedDataset
+from model.device import resolve as resolve_device
 from model.rules import ACTIONS
 from model.nets.embedder import EmbedderConfig, EmbedderModelConfig, PairEmbedder, load_pair_network
 from model.paths import resolve_dataset
@@ -55,6 +56,9 @@ class EmbedderArgs:
     """seed of every random draw (games, pairs, initial weights)"""
     threads: int = 1
     """torch threads (1 is faster on a busy machine)"""
+    device: Literal["auto", "cpu", "cuda"] = "cpu"
+    """where the network and each batch live: cpu, cuda, or auto (cuda when there is one); pairs
+    are still cut on the CPU from one generator, checkpoints are saved on the CPU"""
     run: str = ""
     """run folder (default runs/embedder-<dataset>[-seg])"""
     out: str = ""
@@ -79,14 +83,16 @@ def init_weights(net: PairEmbedder) -> None:
 
 def accuracy_on(net: PairEmbedder, cfg: EmbedderModelConfig, pairs, batch: int = 2048) -> dict:
     cur, goal, label, cm, gm = pairs
+    dev = next(net.parameters()).device
     correct, loss = 0, 0.0
     with torch.no_grad():
         for i in range(0, len(label), batch):
             s = slice(i, i + batch)
-            _, logits = net(cfg.prepare(cur[s], cm[s] if cm is not None else None),
-                            cfg.prepare(goal[s], gm[s] if gm is not None else None))
-            correct += int((logits.argmax(1) == label[s]).sum())
-            loss += float(F.cross_entropy(logits, label[s], reduction="sum"))
+            _, logits = net(cfg.prepare(cur[s], cm[s] if cm is not None else None).to(dev),
+                            cfg.prepare(goal[s], gm[s] if gm is not None else None).to(dev))
+            y = label[s].to(dev)
+            correct += int((logits.argmax(1) == y).sum())
+            loss += float(F.cross_entropy(logits, y, reduction="sum"))
     return {"val_acc": correct / len(label), "val_loss": loss / len(label)}
 
 
@@ -97,8 +103,10 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
     """The shared loop. Returns the path of the best checkpoint (by validation `val_acc`).
     `init_from`: start from another pair network's weights (all but the output layer);
     `jumps`: the Global agent's jump set, recorded in the config (kind "global" only);
-    `meta_extra`: more entries for the checkpoints' meta (the preset)."""
+    `meta_extra`: more entries for the checkpoints' meta (the preset).
+    `validate` gets the network on its device and the validation split on the CPU."""
     torch.set_num_threads(args.threads)
+    dev = resolve_device(getattr(args, "device", "cpu"))
     ds = PreparedDataset.open(resolve_dataset(args.dataset))
     train = load_split(ds, "train", with_masks=args.seg == "gt")
     val = load_split(ds, "val", with_masks=args.seg == "gt")
@@ -119,6 +127,7 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
         if ocfg.net.in_channels != cfg.net.in_channels or ocfg.norm_mean != cfg.norm_mean:
             raise ValueError(f"{init_from} takes other inputs (channels or normalisation) than this run")
         net.load_state_dict({k: v for k, v in other.state_dict().items() if not k.startswith("fc_out.")}, strict=False)
+    net.to(dev)   # initialised on the CPU: the same initial weights on every device
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     gen = torch.Generator().manual_seed(args.seed)
     sampler = PairSampler(train, offsets, weights, aligned=args.offsets == "grid", flips=args.flips)
@@ -153,10 +162,11 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
                 bar.close()
                 run.interrupted(it)
             step_lr(opt, args.lr, args.lr_drop, args.iters, it)
-            cur, goal, label, cm, gm = sampler.sample(args.batch, gen)
+            cur, goal, label, cm, gm = sampler.sample(args.batch, gen)   # on the CPU, from the one generator
+            label = label.to(dev)
             cl = torch.channels_last   # 2x faster convolutions on a CPU
-            _, logits = net(cfg.prepare(cur, cm).contiguous(memory_format=cl),
-                            cfg.prepare(goal, gm).contiguous(memory_format=cl))
+            _, logits = net(cfg.prepare(cur, cm).contiguous(memory_format=cl).to(dev),
+                            cfg.prepare(goal, gm).contiguous(memory_format=cl).to(dev))
             loss = F.cross_entropy(logits, label)
             opt.zero_grad()
             loss.backward()

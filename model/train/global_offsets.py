@@ -63,6 +63,9 @@ class GlobalArgs:
     """seed of every random draw (games, pairs, initial weights)"""
     threads: int = 1
     """torch threads (1 is faster on a busy machine)"""
+    device: Literal["auto", "cpu", "cuda"] = "cpu"
+    """where the network and each batch live: cpu, cuda, or auto (cuda when there is one); pairs
+    are still cut on the CPU from one generator, checkpoints are saved on the CPU"""
     run: str = ""
     """run folder (default runs/global-<dataset>[-seg])"""
     out: str = ""
@@ -109,8 +112,10 @@ def train(args: GlobalArgs, resume: bool = False, overwrite: bool = False, progr
         if "games" not in cache:
             cache["games"] = fixed_game_pairs(ds, val)
         cur, goal, label, start, cm, gm = cache["games"]
+        dev = next(net.parameters()).device
         with torch.no_grad():
-            _, logits = net(cfg.prepare(cur, cm), cfg.prepare(goal, gm))
+            _, logits = net(cfg.prepare(cur, cm).to(dev), cfg.prepare(goal, gm).to(dev))
+        logits = logits.cpu()
         masked = logits.masked_fill(~inside_mask(offsets, start, g.rows, g.cols), float("-inf"))
         inside = float((masked.argmax(1) == label).float().mean())
         unmasked = float((logits.argmax(1) == label).float().mean())

@@ -20,6 +20,9 @@ With a frozen embedder (the default) every embedding is looked up in a cache bui
 
 --preset thesis | authors-code sets the text's or the released code's choices (model/train/presets.py,
 docs/deviations.md); every flag given explicitly wins over the preset.
+
+--device cuda (or auto) runs the policy, the batched environment and the embedding cache on the
+GPU; the games and the sampled moves are still drawn from the CPU generator (model/device.py).
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from tqdm import tqdm
 
 from model import checkpoint
 from model.data.dataset import PreparedDataset
+from model.device import resolve as resolve_device
 from model.env.batched import BatchedEnv, patch_bank
 from model.env.rewards import check_reward
 from model.nets.embedder import load_pair_network
@@ -122,6 +126,9 @@ class ReinforceArgs:
     """seed of every random draw (games, actions, initial weights)"""
     threads: int = 1
     """torch threads (1 is faster on a busy machine: small ops)"""
+    device: Literal["auto", "cpu", "cuda"] = "cpu"
+    """where the policy, the batched games and the embedding cache live: cpu, cuda, or auto (cuda
+    when there is one); random draws stay on the CPU generator, checkpoints are saved on the CPU"""
     cache_dir: str = ""
     """keep the frozen embedder's cached embeddings here (default runs/cache; 'off': nowhere)"""
     name: str = "airloc"
@@ -136,7 +143,7 @@ class ReinforceArgs:
 def discounted_returns(rewards: torch.Tensor, gamma: float) -> torch.Tensor:
     """[B, T] rewards (0 after a game ended) -> [B, T] rewards-to-go."""
     G = torch.zeros_like(rewards)
-    acc = torch.zeros(rewards.shape[0], dtype=rewards.dtype)
+    acc = torch.zeros(rewards.shape[0], dtype=rewards.dtype, device=rewards.device)
     for t in range(rewards.shape[1] - 1, -1, -1):
         acc = rewards[:, t] + gamma * acc
         G[:, t] = acc
@@ -201,8 +208,9 @@ def rollout(policy: AirLocPolicy, env: BatchedEnv, embed, gen: torch.Generator |
         logp_all = F.log_softmax(logits, -1)
         if greedy:
             a = logits.argmax(-1)
-        else:
-            a = torch.multinomial(logp_all.detach().exp(), 1, generator=gen)[:, 0]
+        else:   # drawn by the (CPU) generator wherever the policy runs: one stream on every device
+            p = logp_all.detach().exp()
+            a = torch.multinomial(p if p.device == gen.device else p.cpu(), 1, generator=gen)[:, 0].to(p.device)
         dists.append((env.pos - env.goal).abs().max(1).values)
         r, _, _, active = env.step(a)
         logps.append(logp_all.gather(1, a[:, None])[:, 0])
@@ -283,6 +291,7 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
     if args.norm_cap < 0 or args.position_table < 0 or args.embedder_lr < 0:
         raise ValueError("--norm-cap, --position-table and --embedder-lr cannot be negative")
     torch.set_num_threads(args.threads)
+    dev = resolve_device(args.device)
     ds = PreparedDataset.open(resolve_dataset(args.dataset))
     grid = ds.grid
     cfg, emb_sd, unet_sd, emeta = agent_config(args, grid)
@@ -301,6 +310,7 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
         if ck["kind"] != "agent":
             raise checkpoint.CheckpointError(f"{args.init}: a {ck['kind']} checkpoint, not an agent")
         policy.load_state_dict(ck["state_dict"])
+    policy.to(dev)   # initialised on the CPU: the same initial weights on every device
     frozen = ("seg_net.",) + (("patch_emb.",) if cfg.freeze_embedder else ())
     params = [p for n, p in policy.named_parameters() if not n.startswith(frozen)]
     if cfg.freeze_embedder or not args.embedder_lr:
@@ -315,8 +325,8 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
     # Environments over the training and validation areas, and their embeddings.
     def env_for(split):
         data = load_split(ds, split, with_masks=masks)
-        bank = patch_bank(data.areas, grid, cfg.off_area_fill)
-        mbank = patch_bank(data.masks, grid, (0.0,)) if masks else None
+        bank = patch_bank(data.areas, grid, cfg.off_area_fill).to(dev)
+        mbank = patch_bank(data.masks, grid, (0.0,)).to(dev) if masks else None
         return data, BatchedEnv(bank, grid, args.max_moves, args.reward, mbank)
 
     train_data, train_env = env_for("train")

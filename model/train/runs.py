@@ -6,7 +6,8 @@
     runs/<name>/best.pt, final.pt   product checkpoints (model/checkpoint.py)
 
 Every file is written atomically; an interrupted run resumes from its last state.pt and
-reproduces the uninterrupted run (same seeds, same RNG stream, same optimiser state).
+reproduces the uninterrupted run (same seeds, same RNG stream, same optimiser state). state.pt
+holds CPU tensors whatever device the run trains on, and is loaded with map_location="cpu".
 """
 
 from __future__ import annotations
@@ -21,8 +22,12 @@ from typing import NoReturn
 
 import torch
 
+from model.device import to_cpu
 from model.io import atomic_write_bytes, atomic_write_text
 from model.paths import runs_dir
+
+# What a resumed run may change: how long it runs, and how (not what it computes).
+RESUMABLE_CHANGES = ("iters", "threads", "cache_dir", "device")
 
 
 def command_line(argv: list[str] | None = None) -> str:
@@ -49,14 +54,7 @@ class Run:
         if resume:
             if not state_file.exists():
                 raise FileNotFoundError(f"{run.path}: nothing to resume (no state.pt); start it without --resume")
-            saved = json.loads((run.path / "args.json").read_text())["args"]
-            now = _jsonable(dataclasses.asdict(args))
-            # a field added after the run started ran as its default
-            defaults = _jsonable({f.name: f.default for f in dataclasses.fields(args)
-                                  if f.default is not dataclasses.MISSING})
-            diff = sorted(k for k in set(saved) | set(now)
-                          if k not in ("iters", "threads", "cache_dir")
-                          and saved.get(k, defaults.get(k)) != now.get(k))
+            diff = settings_diff(run.path, args)
             if diff:
                 raise ValueError(f"{run.path} was started with other settings ({', '.join(diff)}); "
                                  f"resume it with the same ones, or start a new run")
@@ -91,7 +89,7 @@ class Run:
 
     def save_state(self, state: dict) -> None:
         buf = io.BytesIO()
-        torch.save(state, buf)
+        torch.save(to_cpu(state), buf)
         atomic_write_bytes(self.path / "state.pt", buf.getvalue())
 
     def interrupted(self, iteration: int) -> NoReturn:
@@ -109,6 +107,18 @@ class Run:
             ck = checkpoint.load(best)
             checkpoint.save(out, kind, ck["config"], ck["state_dict"], ck["meta"])
         return best
+
+
+def settings_diff(path, args) -> list[str]:
+    """The settings (Args fields) the run in folder `path` was started with that differ from
+    `args`, but those a resume may change (RESUMABLE_CHANGES)."""
+    saved = json.loads((Path(path) / "args.json").read_text())["args"]
+    now = _jsonable(dataclasses.asdict(args))
+    # a field added after the run started ran as its default
+    defaults = _jsonable({f.name: f.default for f in dataclasses.fields(args)
+                          if f.default is not dataclasses.MISSING})
+    return sorted(k for k in set(saved) | set(now)
+                  if k not in RESUMABLE_CHANGES and saved.get(k, defaults.get(k)) != now.get(k))
 
 
 def step_lr(opt: torch.optim.Optimizer, lr: float, lr_drop: float, iters: int, it: int) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
@@ -19,6 +20,7 @@ from tqdm import tqdm
 
 from model import checkpoint
 from model.data.dataset import PreparedDataset
+from model.device import resolve as resolve_device
 from model.nets.unet import SegModelConfig, UNet, UNetConfig
 from model.paths import resolve_dataset
 from model.train.data import channel_stats, crop, load_split
@@ -49,6 +51,9 @@ class UNetArgs:
     """seed of every random draw (games, pairs, initial weights)"""
     threads: int = 1
     """torch threads (1 is faster on a busy machine)"""
+    device: Literal["auto", "cpu", "cuda"] = "cpu"
+    """where the network and each batch live: cpu, cuda, or auto (cuda when there is one); crops
+    are still cut on the CPU from one generator, checkpoints are saved on the CPU"""
     run: str = ""
     """run folder (default runs/unet-<dataset>)"""
     out: str = ""
@@ -71,8 +76,9 @@ def grid_patches(data, grid):
 @torch.no_grad()
 def seg_scores(net: UNet, cfg: SegModelConfig, rgb: torch.Tensor, mask: torch.Tensor, batch: int = 512) -> dict:
     inter = union = correct = 0
+    dev = next(net.parameters()).device
     for i in range(0, len(rgb), batch):
-        pred = net.predict_mask(normalise(rgb[i:i + batch], cfg)).bool()
+        pred = net.predict_mask(normalise(rgb[i:i + batch], cfg).to(dev)).bool().cpu()
         gt = mask[i:i + batch].bool()
         inter += int((pred & gt).sum())
         union += int((pred | gt).sum())
@@ -82,6 +88,7 @@ def seg_scores(net: UNet, cfg: SegModelConfig, rgb: torch.Tensor, mask: torch.Te
 
 def train(args: UNetArgs, resume: bool = False, overwrite: bool = False, progress: bool = True) -> Path:
     torch.set_num_threads(args.threads)
+    dev = resolve_device(args.device)
     ds = PreparedDataset.open(resolve_dataset(args.dataset))
     g = ds.grid
     train_data = load_split(ds, "train", with_masks=True)
@@ -93,7 +100,7 @@ def train(args: UNetArgs, resume: bool = False, overwrite: bool = False, progres
                            args, resume=resume, overwrite=overwrite)
 
     torch.manual_seed(args.seed)
-    net = UNet(cfg.net)
+    net = UNet(cfg.net).to(dev)   # initialised on the CPU: the same initial weights on every device
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     gen = torch.Generator().manual_seed(args.seed)
     val_rgb, val_mask = grid_patches(val_data, g)
@@ -130,8 +137,8 @@ def train(args: UNetArgs, resume: bool = False, overwrite: bool = False, progres
             top = torch.randint(A - P + 1, (args.batch,), generator=gen)
             left = torch.randint(A - P + 1, (args.batch,), generator=gen)
             flip = torch.randint(4, (args.batch,), generator=gen) if args.flips else None
-            x = normalise(crop(train_data.areas, which, top, left, P, flip), cfg)
-            y = crop(train_data.masks, which, top, left, P, flip)[:, 0].long()
+            x = normalise(crop(train_data.areas, which, top, left, P, flip), cfg).to(dev)
+            y = crop(train_data.masks, which, top, left, P, flip)[:, 0].long().to(dev)
             loss = F.cross_entropy(net(x), y)
             opt.zero_grad()
             loss.backward()
