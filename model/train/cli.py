@@ -134,7 +134,11 @@ def given(cls, ns: argparse.Namespace) -> dict:
 def from_namespace(cls, ns: argparse.Namespace):
     """The dataclass `cls` from parsed arguments (other attributes of `ns` are ignored): the
     flags given, over the preset's values when `cls` has a `preset` field, over the defaults."""
-    explicit = given(cls, ns)
+    return from_values(cls, given(cls, ns))
+
+
+def from_values(cls, explicit: dict):
+    """The dataclass `cls` from the fields given explicitly, as `from_namespace` builds it."""
     if any(f.name == "preset" for f in dataclasses.fields(cls)):
         from model.train.presets import make_args
 

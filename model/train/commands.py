@@ -2,7 +2,8 @@
 
 Every command writes a run folder under runs/ (args, log.jsonl, resumable state, best.pt and
 final.pt checkpoints), can be resumed with --resume after an interruption, and copies its
-best checkpoint to --out when given.
+best checkpoint to --out when given. `--seeds 0-4 --jobs N` trains those seeds of the same
+command as parallel processes, each its own resumable run (model/train/seeds.py).
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ import argparse
 import importlib
 import json
 
-from model.train.cli import add_arguments, from_namespace
+from model.train.cli import add_arguments, from_namespace, given
 
 # `airloc train NAME`: (trainer module, its Args dataclass, help). Every option of a trainer
 # comes from its Args (model/train/cli.py), plus the run options below.
@@ -28,13 +29,27 @@ def _run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue an interrupted run (same settings; --iters may grow)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--seeds", metavar="LIST",
+                   help="train these seeds (e.g. 0-4 or 0,2,5), each as a process and a run of its own: run folder "
+                        "<run>-seed<k>, --out FILE-seed<k>.pt, name <name>-seed<k>; with --resume the unfinished "
+                        "ones go on and the finished ones are skipped; a summary over the seeds at the end")
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="with --seeds: how many seeds run at the same time (default 1)")
 
 
 def _train(module: str, args_class: str):
     """The command that builds `args_class` from the parsed line and runs `module.train`."""
     def cmd(a: argparse.Namespace) -> int:
         mod = importlib.import_module(module)
-        args = from_namespace(getattr(mod, args_class), a)
+        cls = getattr(mod, args_class)
+        if a.seeds is not None:
+            from model.train.seeds import parse_seeds, run_seeds
+
+            kind = next(k for k, v in TRAINERS.items() if v[0] == module)
+            return run_seeds(kind, cls, given(cls, a), parse_seeds(a.seeds), a.jobs, a.resume, a.overwrite)
+        if a.jobs != 1:
+            raise ValueError("--jobs goes with --seeds (one run is one process)")
+        args = from_namespace(cls, a)
         return _finish(mod.train(args, resume=a.resume, overwrite=a.overwrite, progress=not a.quiet))
     return cmd
 

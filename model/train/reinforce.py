@@ -342,11 +342,15 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
     vgames = val_games(ds, val_data.indices, args.max_moves)
 
     it, best, wall = 0, -1.0, 0.0
+    # the training numbers averaged since the last validation point (saved too: a run stopped
+    # between two validation points logs the same averages when resumed)
+    stats = {"loss": 0.0, "success": 0.0, "return": 0.0, "entropy": 0.0, "n": 0}
     if state is not None:
         policy.load_state_dict(state["policy"])
         opt.load_state_dict(state["opt"])
         gen.set_state(state["rng"])
         it, best, wall = state["iter"], state["best"], state["wall_s"]
+        stats = {**stats, **state.get("stats", {})}   # a state saved before they were: from the point it stopped
         run.truncate_log(it)
 
     meta = {"name": args.name, "dataset": ds.name, "dataset_hash": ds.hash, "split": "train",
@@ -361,7 +365,7 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
 
     def save_state():
         run.save_state({"policy": policy.state_dict(), "opt": opt.state_dict(), "rng": gen.get_state(),
-                        "iter": it, "best": best, "wall_s": wall})
+                        "iter": it, "best": best, "wall_s": wall, "stats": dict(stats)})
 
     def train_mode():
         policy.train()
@@ -371,7 +375,6 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
     if it == 0:   # the untrained start, for the curve
         policy.eval()
         run.log({"iter": 0, **evaluate(policy, val_env, val_embed, vgames, args.val_flips), "wall_s": 0.0})
-    stats = {"loss": 0.0, "success": 0.0, "return": 0.0, "entropy": 0.0, "n": 0}
     bar = tqdm(total=args.iters, initial=it, desc="train agent", disable=not progress, unit="it")
     t0 = time.perf_counter() - wall
     train_mode()
