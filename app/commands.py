@@ -186,7 +186,8 @@ def _sessions(url: str | None):
     """Sessions on an existing database (migrated to the current schema)."""
     from sqlalchemy.engine import make_url
 
-    from app.db import Database, init_schema
+    from app.db import Database
+    from app.schema import init_schema
     from app.settings import Settings
 
     url = url or Settings().database_url

@@ -20,11 +20,12 @@ from sqlalchemy.exc import OperationalError
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from app.db import Busy, Database, init_schema
+from app.db import Busy, Database
 from app.deps import Services
 from app.errors import ApiError
 from app.middleware import BodyLimit, SecurityHeaders
 from app.researcher_deps import LoginRequired, PageError
+from app.schema import init_schema
 from app.routes import agents, game, participant, researcher
 from app.services import agent_games, researcher_auth, sweep
 from app.services.studies import LoadedStudy, open_study, register

@@ -270,7 +270,8 @@ def test_two_workers_claim_disjoint_jobs_on_postgresql(dataset, tmp_path):
 def test_migration_adds_the_agent_jobs_to_a_version_4_database(tmp_path):
     from sqlalchemy import inspect
 
-    from app.db import SCHEMA_VERSION, init_schema, make_engine
+    from app.db import make_engine
+    from app.schema import SCHEMA_VERSION, init_schema
 
     engine = make_engine(f"sqlite:///{tmp_path}/db.sqlite")
     init_schema(engine, target=4)

@@ -20,7 +20,8 @@ from fastapi.testclient import TestClient  # noqa: E402
 
 from app import models as m  # noqa: E402
 from app.cli import main as cli  # noqa: E402
-from app.db import SCHEMA_VERSION, init_schema, make_engine  # noqa: E402
+from app.db import make_engine  # noqa: E402
+from app.schema import SCHEMA_VERSION, init_schema  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.studies import StudyError, parse_study  # noqa: E402

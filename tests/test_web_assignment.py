@@ -10,8 +10,10 @@ import pytest
 from sqlalchemy import select
 
 from app import models as m
-from app.db import init_schema, make_engine, session_factory
-from app.services import assignment, participants as pp, progress
+from app.db import make_engine, session_factory
+from app.schema import init_schema
+from app.services import assignment, presence, progress
+from app.services import participants as pp
 from app.services.studies import open_study, register
 from app.studies import parse_study
 from app.testing import FakeClock, build_test_dataset, study_toml
@@ -83,7 +85,7 @@ def test_released_slots_go_to_the_next_participant(env):
     clock.advance(29 * 60)
     with sessions() as db:      # these two are seen again in time
         for name in ("stays1", "stays2"):
-            pp.touch(db, study, pp.by_external_id(db, study.id, name), clock())
+            presence.touch(db, study, pp.by_external_id(db, study.id, name), clock())
         db.commit()
     clock.advance(2 * 60)       # "gone" has not been seen for 31 minutes
     fourth = join_and_assign(study, sessions, clock, "fourth")

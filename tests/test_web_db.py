@@ -8,7 +8,8 @@ import pytest
 from sqlalchemy import inspect, select, text
 
 from app import models as m
-from app.db import SCHEMA_VERSION, SchemaError, init_schema, make_engine, session_factory
+from app.db import make_engine, session_factory
+from app.schema import SCHEMA_VERSION, SchemaError, init_schema
 from app.services.records import store_trajectory, trajectory
 from model.records import GameSpec, Step, Trajectory
 

@@ -18,7 +18,8 @@ warnings.filterwarnings("ignore", message=".*httpx.*")
 from fastapi.testclient import TestClient  # noqa: E402
 
 from app import models as m  # noqa: E402
-from app.db import SCHEMA_VERSION, Base, init_schema, make_engine  # noqa: E402
+from app.db import Base, make_engine  # noqa: E402
+from app.schema import SCHEMA_VERSION, init_schema  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.services import sweep  # noqa: E402
 from app.settings import Settings  # noqa: E402

@@ -25,6 +25,7 @@ from sqlalchemy.orm import Session
 from app import models as m
 from app.db import Database
 from app.services import participants as pp
+from app.services import presence
 from app.services.studies import LoadedStudy
 
 
@@ -84,7 +85,7 @@ def _pilot(db: Session, s: LoadedStudy, params) -> tuple[bool, Outcome | None]:
 def _current(db: Session, s: LoadedStudy, cookies: Mapping[str, str], now: datetime) -> m.Participant | None:
     p = pp.by_cookie(db, s.id, cookies.get(pp.cookie_name(s.id)))
     if p is not None:
-        pp.touch(db, s, p, now)
+        presence.touch(db, s, p, now)
     return p
 
 
@@ -160,6 +161,7 @@ def resume(database: Database, s: LoadedStudy, form, now: datetime) -> Outcome:
         if secret is None:
             return Outcome(page="resume", identity=who.form_fields(), status=403,
                            text="That resume code is not right. Please check it and try again.")
+        presence.touch(db, s, p, now, force=True)
         return Outcome(url=where_next(s, p), cookie=secret)
 
 

@@ -19,6 +19,7 @@ from app.db import Database
 from app.errors import ApiError, not_found
 from app.services import games, progress
 from app.services import participants as pp
+from app.services import presence
 from app.services.studies import LoadedStudy
 
 MAX_TOKEN = 64
@@ -58,14 +59,14 @@ def own_play(db: Session, studies: Mapping[str, LoadedStudy], token: str,
 def session_view(database: Database, s: LoadedStudy, cookies, now: datetime) -> dict[str, Any]:
     with database.write() as db:
         p = participant(db, s, cookies)
-        pp.touch(db, s, p, now)
+        presence.touch(db, s, p, now)
         return progress.session_view(db, s, p, now)
 
 
 def new_practice(database: Database, s: LoadedStudy, cookies, now: datetime) -> dict[str, Any]:
     with database.write() as db:
         p = participant(db, s, cookies)
-        pp.touch(db, s, p, now)
+        presence.touch(db, s, p, now)
         play = progress.begin_practice(db, s, p, now)
         return progress.game_view(db, s, p, play, now)
 
@@ -73,7 +74,7 @@ def new_practice(database: Database, s: LoadedStudy, cookies, now: datetime) -> 
 def begin_scored(database: Database, s: LoadedStudy, cookies, now: datetime) -> dict[str, Any]:
     with database.write() as db:
         p = participant(db, s, cookies)
-        pp.touch(db, s, p, now)
+        presence.touch(db, s, p, now)
         progress.begin_scored(db, s, p, now)
         return progress.session_view(db, s, p, now)
 
@@ -82,7 +83,7 @@ def page_event(database: Database, s: LoadedStudy, cookies, kind: str, game: str
                client_ms: float | None, detail: dict | None, now: datetime) -> None:
     with database.write() as db:
         p = participant(db, s, cookies)
-        pp.touch(db, s, p, now)
+        presence.touch(db, s, p, now)
         play = None
         if game is not None:
             play = db.scalar(select(m.Play).where(m.Play.token == game))
@@ -96,7 +97,7 @@ def page_event(database: Database, s: LoadedStudy, cookies, kind: str, game: str
 
 def ping(database: Database, s: LoadedStudy, cookies, now: datetime) -> None:
     with database.write() as db:
-        pp.touch(db, s, participant(db, s, cookies), now, force=True)
+        presence.touch(db, s, participant(db, s, cookies), now, force=True)
 
 
 # -- one game -------------------------------------------------------------------------------------
@@ -105,7 +106,7 @@ def game_state(database: Database, studies, token: str, cookies, now: datetime) 
     """The game as the browser may see it (ending it first if its deadline has passed)."""
     with database.write() as db:
         play, s, p = own_play(db, studies, token, cookies)
-        pp.touch(db, s, p, now)
+        presence.touch(db, s, p, now)
         games.expire_if_due(db, play, s.grid, now)
         return progress.game_view(db, s, p, play, now)
 
@@ -113,7 +114,7 @@ def game_state(database: Database, studies, token: str, cookies, now: datetime) 
 def start(database: Database, studies, token: str, cookies, now: datetime) -> dict[str, Any]:
     with database.write() as db:
         play, s, p = own_play(db, studies, token, cookies)
-        pp.touch(db, s, p, now)
+        presence.touch(db, s, p, now)
         pp.require_active(p)
         if play.status == m.ASSIGNED and progress.current(db, s, p, now) is not play:
             raise ApiError(409, "not_next", "this is not the game to play now; reload the page")
@@ -128,7 +129,7 @@ def move(database: Database, studies, token: str, cookies, step: int, action: in
     refused: ApiError | None = None
     with database.write() as db:
         play, s, p = own_play(db, studies, token, cookies)
-        pp.touch(db, s, p, now)
+        presence.touch(db, s, p, now)
         try:
             res = games.move(db, play, s.grid, step, action, reaction_ms, now)
         except ApiError as e:

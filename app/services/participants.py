@@ -99,8 +99,7 @@ def resume_with_code(db: Session, study: LoadedStudy, p: m.Participant, code: st
     secret = secrets.token_urlsafe(32)
     p.cookie_hash = hash_secret(secret)
     log(db, p, "resumed", now, detail={"via": "resume code"})
-    touch(db, study, p, now, force=True)
-    return secret
+    return secret          # (the caller marks p as seen: app/services/presence.py)
 
 
 def reissue_resume_code(db: Session, p: m.Participant, now: datetime) -> str:
@@ -119,8 +118,7 @@ def consent(db: Session, study: LoadedStudy, who: Identity, now: datetime,
     if existing is not None:
         existing.cookie_hash = hash_secret(secret)
         log(db, existing, "resumed", now, detail={"via": "entry link"})
-        touch(db, study, existing, now)
-        return existing, secret, True
+        return existing, secret, True       # (the caller marks it as seen: app/services/presence.py)
     external = who.external_id or f"anon-{secrets.token_hex(8)}"
     p = m.Participant(study_id=study.id, external_id=external, id_source=who.source,
                       prolific_study_id=who.prolific_study_id, prolific_session_id=who.prolific_session_id,
@@ -143,28 +141,6 @@ def log(db: Session, p: m.Participant | None, kind: str, now: datetime, study_id
         play: m.Play | None = None, client_ms: float | None = None, detail: dict | None = None) -> None:
     db.add(m.Event(study_id=study_id or p.study_id, participant_id=p.id if p else None,
                    play_id=play.id if play else None, kind=kind, at=now, client_ms=client_ms, detail=detail))
-
-
-def touch(db: Session, study: LoadedStudy, p: m.Participant, now: datetime, force: bool = False) -> None:
-    """The participant was seen now. One who had timed out is back: restore their state and
-    give them scored games again for the slots that were released.
-
-    The last-seen time is written at most every `TOUCH_EVERY` (unless `force`): it only has to
-    be good to minutes (release after absence, "online"), and most requests then write nothing."""
-    if p.state != m.TIMED_OUT:
-        if force or now - p.last_seen_at >= TOUCH_EVERY:
-            p.last_seen_at = now
-        return
-    p.last_seen_at = now
-    from app.services import assignment
-
-    plays = list(p.plays)
-    if p.scored_started_at is not None:
-        p.state = m.PLAYING
-        assignment.assign_scored(db, study, p, now)
-    else:
-        p.state = m.PRACTISING if any(x.practice for x in plays) else m.CONSENTED
-    log(db, p, "back_after_timeout", now, detail={"state": p.state})
 
 
 def require_active(p: m.Participant) -> None:
