@@ -87,13 +87,15 @@ def main() -> int:
     wall = time.perf_counter() - t0
 
     # The policy step alone (embedder on the pair, position code, LSTM, head), batch 1: as a
-    # player runs it (goal features and position code of the game computed once), and in full.
+    # player runs it (goal features and position code of the game computed once, the traced step
+    # where there is one: AIRLOC_AGENT_JIT=0 times the eager one), and in full on the pair.
     pol = agent.policy
     cur, goal, pos = torch.rand(1, 3, 48, 48), torch.rand(1, 3, 48, 48), torch.tensor([[2, 2]])
     with torch.inference_mode():
         goal_s1 = pol.goal_features(goal)
         code = encode(pos, pol.cfg.position) if pol.cfg.use_position else None
-        timed = {"goal": lambda: pol.step_with_goal(cur, goal_s1, pos, None, None, code),
+        step = agent.frozen or agent._eager     # what a move runs: the traced step on the CPU
+        timed = {"goal": lambda: step(cur, goal_s1, pos, None, None, code),
                  "full": lambda: pol.step(cur, goal, pos)}
         step_ms = {}
         for k, f in timed.items():
@@ -108,6 +110,7 @@ def main() -> int:
     print(json.dumps({
         "benchmark": "inference: time per action, one game at a time",
         "checkpoint": source, "lstm_step": pol.cfg.lstm_step, "games": len(games), "on": where,
+        "step": "torchscript (frozen trace)" if agent.frozen is not None else "eager",
         "actions": int(moves), "threads": torch.get_num_threads(),
         "ms_per_action_mean": round(float(think.mean()), 3),
         "ms_per_action_median": round(float(np.median(think)), 3),

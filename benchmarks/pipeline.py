@@ -1,6 +1,6 @@
 """Wall time of the full training pipeline on the shared Dubai data; prints JSON.
 
-    python benchmarks/pipeline.py [--dataset dubai] [--embedder-iters N] [--agent-iters N] [--quick]
+    python benchmarks/pipeline.py [--dataset dubai] [--embedder-iters N] [--agent-iters N] [--device cpu|cuda|auto] [--quick]
 
 Stage 1 pretrains the embedder, stage 2 trains the AiRLoc agent with REINFORCE on it, with
 the committed schedule (the defaults of `airloc train embedder` / `airloc train agent`, the
@@ -9,8 +9,11 @@ embeddings are reused (the agent stage's time includes building them). Runs go t
 folder under runs/bench-pipeline/. The dataset is datasets/dubai, imported from
 ../shared/data/dubai first if it is missing. Targets: the whole pipeline <= 60 min on this
 2-core machine (the original research code: ~75 h for its schedule, 0.77 embedder it/s and
-0.185 REINFORCE it/s measured on this CPU). The machine is shared: load averages are printed.
+0.185 REINFORCE it/s measured on this CPU). The machine is shared: the load averages
+(os.getloadavg(): 1, 5 and 15 minutes) before, between the stages and after are in the JSON.
 --quick runs a few iterations of each stage only (a smoke test of the script, not a timing).
+--device cuda (or auto) trains both stages there (docs/training.md: publish GPU numbers beside
+the CPU ones, with the device named).
 """
 
 from __future__ import annotations
@@ -61,11 +64,16 @@ def main() -> int:
     ap.add_argument("--embedder-iters", type=int, default=COMMITTED["embedder"]["iters"])
     ap.add_argument("--agent-iters", type=int, default=COMMITTED["agent"]["iters"])
     ap.add_argument("--threads", type=int, default=1, help="torch threads per stage (default 1, as committed)")
+    ap.add_argument("--device", choices=["auto", "cpu", "cuda"], default="cpu",
+                    help="where both stages train (default cpu, as committed)")
     ap.add_argument("--quick", action="store_true", help="a few iterations per stage (smoke test)")
     ap.add_argument("--progress", action="store_true", help="show progress bars (stderr)")
     a = ap.parse_args()
     if a.quick:
         a.embedder_iters, a.agent_iters = 20, 20
+    from model.device import resolve
+
+    device = resolve(a.device)     # refused here, with the reason, before any work
     ds = ensure_dubai(a.dataset)
     out = ROOT / "runs" / "bench-pipeline"
     shutil.rmtree(out, ignore_errors=True)
@@ -73,11 +81,12 @@ def main() -> int:
 
     t0 = time.perf_counter()
     e_args = emb_train.EmbedderArgs(str(ds), **{**COMMITTED["embedder"], "iters": a.embedder_iters},
-                                    threads=a.threads, run=str(out / "embedder"))
+                                    threads=a.threads, device=a.device, run=str(out / "embedder"))
     emb = emb_train.train(e_args, progress=a.progress)
     t1 = time.perf_counter()
+    load1 = os.getloadavg()
     r_args = reinforce.ReinforceArgs(str(ds), str(emb), **{**COMMITTED["agent"], "iters": a.agent_iters},
-                                     threads=a.threads, run=str(out / "agent"), cache_dir="off")
+                                     threads=a.threads, device=a.device, run=str(out / "agent"), cache_dir="off")
     agent = reinforce.train(r_args, progress=a.progress)
     t2 = time.perf_counter()
 
@@ -87,7 +96,8 @@ def main() -> int:
     r_train_s = r_log[-1]["wall_s"]            # the REINFORCE loop alone (no cache building)
     print(json.dumps({
         "benchmark": "pipeline: embedder pretraining + REINFORCE on the Dubai train split",
-        "dataset": str(ds), "quick": a.quick,
+        "dataset": str(ds), "quick": a.quick, "device": str(device),
+        "gpu": __import__("torch").cuda.get_device_name(device) if device.type == "cuda" else None,
         "embedder": {"iters": a.embedder_iters, "batch": e_args.batch, "threads": e_args.threads,
                      "wall_s": round(t1 - t0, 1), "loop_it_per_s": round(a.embedder_iters / e_train_s, 2),
                      "best_val_acc": round(checkpoint.load(emb)["meta"]["val_acc"], 4)},
@@ -97,7 +107,8 @@ def main() -> int:
                   "best_val_success": round(checkpoint.load(agent)["meta"]["val_success"], 4)},
         "total_wall_s": round(t2 - t0, 1), "total_wall_min": round((t2 - t0) / 60, 2), "target_min": 60,
         "original_code_estimate_h": 75,
-        "load_avg_before": [round(x, 2) for x in load0], "load_avg_after": [round(x, 2) for x in os.getloadavg()],
+        "load_avg_before": [round(x, 2) for x in load0], "load_avg_between_stages": [round(x, 2) for x in load1],
+        "load_avg_after": [round(x, 2) for x in os.getloadavg()],
     }, indent=1))
     return 0
 

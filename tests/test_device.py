@@ -197,6 +197,7 @@ def test_agent_moves_equal_the_full_policy_step_bit_for_bit(cfg):
         for p in pol.parameters():
             p.add_(0.05 * torch.randn_like(p))
     agent = AirLocAgent(pol, "a")
+    assert agent.frozen is not None          # on the CPU: the traced step, checked here against the full one
     rng = np.random.default_rng(0)
     grid = Grid()
     for i in range(6):
@@ -221,6 +222,14 @@ def test_agent_moves_equal_the_full_policy_step_bit_for_bit(cfg):
             want = torch.softmax(logits[0].double(), -1).numpy()
             assert np.array_equal(np.asarray(step.probs), want), (i, step.t)
             st.step(step.action)
+
+
+def test_the_traced_step_can_be_switched_off(monkeypatch):
+    from model.agents.airloc import AirLocAgent
+    from model.nets.policy import AgentConfig, AirLocPolicy
+
+    monkeypatch.setenv("AIRLOC_AGENT_JIT", "0")
+    assert AirLocAgent(AirLocPolicy(AgentConfig(lstm_step="cell")), "a").frozen is None
 
 
 def test_agent_moves_between_devices():
