@@ -15,7 +15,7 @@ SECURITY_HEADERS = [
     # The study link carries the participant's id: never pass it on to another site.
     (b"referrer-policy", b"no-referrer"),
     (b"content-security-policy",
-     b"default-src 'self'; img-src 'self'; style-src 'self'; script-src 'self'; "
+     b"default-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; "
      b"frame-ancestors 'none'; form-action 'self'; base-uri 'none'"),
 ]
 

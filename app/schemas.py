@@ -72,6 +72,7 @@ class GameOut(BaseModel):
     on_area: bool | None = None
     path: list[list[int]] | None = None
     current_image: str | None = None
+    current_image_data: str | None = None     # the same patch as a data: URI (no second request)
     goal_image: str | None = None
     seen: list[SeenOut] | None = None
     outcome: Literal["success", "out_of_moves", "timeout", "abandoned"] | None = None

@@ -7,7 +7,7 @@ the committed schedule (the defaults of `airloc train embedder` / `airloc train 
 same commands that made checkpoints/dubai/, see docs/training.md), from scratch: no cached
 embeddings are reused (the agent stage's time includes building them). Runs go to a fresh
 folder under runs/bench-pipeline/. The dataset is datasets/dubai, imported from
-../shared/data/dubai first if it is missing. Targets: the whole pipeline <= 60 min on this
+../shared/data/dubai first if it is missing. Targets: the whole pipeline <= 30 min on this
 2-core machine (the original research code: ~75 h for its schedule, 0.77 embedder it/s and
 0.185 REINFORCE it/s measured on this CPU). The machine is shared: the load averages
 (os.getloadavg(): 1, 5 and 15 minutes) before, between the stages and after are in the JSON.
@@ -105,7 +105,7 @@ def main() -> int:
                   "wall_s": round(t2 - t1, 1), "cache_and_setup_s": round(t2 - t1 - r_train_s, 1),
                   "loop_it_per_s": round(a.agent_iters / r_train_s, 2),
                   "best_val_success": round(checkpoint.load(agent)["meta"]["val_success"], 4)},
-        "total_wall_s": round(t2 - t0, 1), "total_wall_min": round((t2 - t0) / 60, 2), "target_min": 60,
+        "total_wall_s": round(t2 - t0, 1), "total_wall_min": round((t2 - t0) / 60, 2), "target_min": 30,
         "original_code_estimate_h": 75,
         "load_avg_before": [round(x, 2) for x in load0], "load_avg_between_stages": [round(x, 2) for x in load1],
         "load_avg_after": [round(x, 2) for x in os.getloadavg()],

@@ -83,7 +83,7 @@ async def play_game(c, st: Stats, g: dict, pace, deadline: float, rng: random.Ra
     if r is None:
         return False
     g = r.json()
-    for path in (g["goal_image"], g["current_image"]):
+    for path in (g["goal_image"],) + (() if g.get("current_image_data") else (g["current_image"],)):
         await call(c, st, "GET", path)
     while g["status"] == "playing":
         if time.monotonic() > deadline:
@@ -99,7 +99,8 @@ async def play_game(c, st: Stats, g: dict, pace, deadline: float, rng: random.Ra
             return True
         g = r.json()
         st.moves_acked += not g.get("repeated")
-        await call(c, st, "GET", g["current_image"])
+        if not g.get("current_image_data"):         # as the browser: an inline patch needs no request
+            await call(c, st, "GET", g["current_image"])
     return True
 
 

@@ -248,3 +248,23 @@ def test_two_tabs_on_one_game_agree(server, browser):
         assert not any(raw in body for raw in RAW), body
         assert not t.problems, t.problems
     ctx.close()
+
+
+def test_a_move_needs_no_image_request(server, browser):
+    """The new patch comes inline with the move's answer; the map and the move buttons reuse it:
+    after the first screen, a move is one request, not two."""
+    url, app = server
+    ctx = browser.new_context(viewport={"width": 1280, "height": 633})
+    page = ctx.new_page()
+    tab = Tab(page, app).start_practice(url, "img-count")
+    images: list[str] = []
+    page.on("request", lambda r: images.append(r.url) if "/api/img/" in r.url else None)
+    here, left = tab.pos(), tab.shown_moves_left()
+    for a in tab.safe(here, 4):
+        tab.keydowns({"key": key(a)})
+        left -= 1
+        tab.wait_moves_left(left)
+    assert images == [], f"a move fetched patch images: {images}"
+    src = page.get_attribute("#current", "src")
+    assert src.startswith("data:image/png;base64,") and tab.problems == []
+    ctx.close()

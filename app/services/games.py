@@ -22,10 +22,11 @@ moves and time left. Never the area, the goal's cell, or the game's key.
 
 from __future__ import annotations
 
+import base64
 import secrets
 from dataclasses import dataclass
 from datetime import datetime, timedelta
-from typing import Any
+from typing import Any, Callable
 
 from sqlalchemy import delete, select, update
 from sqlalchemy.orm import Session
@@ -244,8 +245,12 @@ def move(db: Session, play: m.Play, grid: Grid, step: int, action: int, reaction
 
 
 def view(db: Session, play: m.Play, grid: Grid, now: datetime, scored_index: int | None = None,
-         scored_total: int | None = None) -> dict[str, Any]:
-    """What the participant's browser may know about this game, and nothing more."""
+         scored_total: int | None = None, png: Callable[[tuple[int, int]], bytes] | None = None) -> dict[str, Any]:
+    """What the participant's browser may know about this game, and nothing more.
+
+    With `png` (a cell's patch image), the current patch also comes inline as a data URI: the
+    browser shows it without a second request after every move (the most frequent request of a
+    study otherwise), and keeps it for the map and the move buttons."""
     out: dict[str, Any] = {
         "game": play.token, "practice": play.practice, "status": play.status,
         "number": scored_index, "of": scored_total,
@@ -269,6 +274,8 @@ def view(db: Session, play: m.Play, grid: Grid, now: datetime, scored_index: int
         "on_area": grid.inside(state.position),
         "path": [list(c) for c in state.path],
         "current_image": image_url(tokens[state.position]),
+        "current_image_data": None if png is None else
+        "data:image/png;base64," + base64.b64encode(png(state.position)).decode("ascii"),
         "goal_image": image_url(goal),
         "seen": [{"cell": list(c), "image": image_url(t)} for c, t in tokens.items()],
         "outcome": None if state.outcome == PLAYING else state.outcome,

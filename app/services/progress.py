@@ -45,7 +45,8 @@ def scored_number(p: m.Participant, play: m.Play) -> tuple[int | None, int | Non
 
 def game_view(db: Session, study: LoadedStudy, p: m.Participant, play: m.Play, now: datetime) -> dict[str, Any]:
     n, of = scored_number(p, play)
-    return games.view(db, play, study.grid, now, n, of)
+    area_id = play.game.area_id
+    return games.view(db, play, study.grid, now, n, of, png=lambda cell: study.images.png(area_id, cell))
 
 
 def session_view(db: Session, study: LoadedStudy, p: m.Participant, now: datetime) -> dict[str, Any]:

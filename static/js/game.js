@@ -165,9 +165,20 @@
   }
 
   // ---- the game ---------------------------------------------------------------------
+  // Patches the server sent inline with a move (data: URIs), by their URL: the map and the move
+  // buttons show them without asking the server again. Kept for the current game only.
+  const inline = new Map();
+  let inlineGame = null;
+  const srcOf = (url) => inline.get(url) || url;
+
+  function keepInline() {
+    if (inlineGame !== game.game) { inline.clear(); inlineGame = game.game; }
+    if (game.current_image_data) inline.set(game.current_image, game.current_image_data);
+  }
+
   function seenImages() {
     const m = new Map();
-    for (const s of game.seen || []) m.set(s.cell.join(","), s.image);
+    for (const s of game.seen || []) m.set(s.cell.join(","), srcOf(s.image));
     return m;
   }
 
@@ -230,7 +241,8 @@
   async function showGame(fresh) {
     // Load the new patches first, then change the whole screen at once.
     if (fresh) await loadImage($("goal"), game.goal_image);
-    await loadImage($("current"), game.current_image);
+    keepInline();
+    await loadImage($("current"), srcOf(game.current_image));
     const seen = seenImages();
     app.dataset.game = game.status;     // "playing" or "finished": for tests and styles
     $("moves-left").textContent = game.moves_left;
