@@ -19,7 +19,8 @@ from fastapi.testclient import TestClient  # noqa: E402
 from app import models as m  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.settings import Settings  # noqa: E402
-from app.testing import TEST_PASSWORD, build_test_dataset, running_server, study_toml  # noqa: E402
+from app.testing import TEST_PASSWORD, build_test_dataset, running_server, start_and_goal, study_toml  # noqa: E402
+from model.rules import move  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -105,7 +106,9 @@ def test_a_full_disk_answers_503_json_and_keeps_what_was_stored(dataset, tmp_pat
     c.post("/s/t/consent", data={"decision": "accept", "participant": "p1"})
     g = c.post("/api/s/t/scored").json()["current"]
     g = c.post(f"/api/games/{g['game']}/start").json()
-    assert c.post(f"/api/games/{g['game']}/moves", json={"step": 0, "action": 2}).status_code == 200
+    start, goal = start_and_goal(app, g["game"])
+    a = next(a for a in range(8) if goal not in (move(start, a), move(move(start, a), a)))   # the game goes on
+    assert c.post(f"/api/games/{g['game']}/moves", json={"step": 0, "action": a}).status_code == 200
 
     engine = app.state.db.write_engine
 
@@ -127,7 +130,7 @@ def test_a_full_disk_answers_503_json_and_keeps_what_was_stored(dataset, tmp_pat
     with app.state.db.read() as s:
         assert s.scalar(select(func.count()).select_from(m.Move)) == 1          # nothing lost, nothing half-written
         assert s.scalar(select(func.count()).select_from(m.Event).where(m.Event.kind == "hidden")) == n
-    assert c.post(f"/api/games/{g['game']}/moves", json={"step": 1, "action": 2}).status_code == 200
+    assert c.post(f"/api/games/{g['game']}/moves", json={"step": 1, "action": a}).status_code == 200
 
 
 def test_a_read_only_database_at_start_is_one_line(dataset, tmp_path):

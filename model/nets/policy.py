@@ -168,8 +168,9 @@ class AirLocPolicy(nn.Module):
         """`step` with the goal's features from `goal_features` (and, optionally, the position's
         code): the same operations on the same values, so the same outputs bit for bit (tested).
 
-        The embedder's layers are called as functions (`_units`), not through their modules: at
-        batch 1 on a CPU the module calls cost about as much as the small convolutions."""
+        The embedder's layers are called as the functions their modules call (`_units`), with the
+        2x2 max-pool computed without max_pool2d's index search: at batch 1 on a CPU every call and
+        operator costs microseconds of its own (docs/training.md, "Inference")."""
         emb = self.patch_emb
         s1 = _units(emb.start_double_conv1, self.prepare(cur, cur_mask))
         s2 = _units(emb.start_double_conv2, torch.cat([s1, goal_s1], 1))
@@ -190,7 +191,7 @@ def _units(double, x: torch.Tensor) -> torch.Tensor:
 
 
 def _relu_max_pool(y: torch.Tensor, pool: nn.MaxPool2d) -> torch.Tensor:
-    """pool(relu(y)). For the 2x2, stride-2 pool of the embedder (on even sizes): the elementwise
+    """The values of pool(relu(y)). For the 2x2, stride-2 pool of the embedder (on even sizes): the elementwise
     maximum of the four strided quarter views, then the ReLU. A maximum picks one of its inputs
     and the ReLU is monotone, so the values are the same; max_pool2d's CPU kernel tracks the
     index of each maximum with data-dependent branches and costs 2-6x more at batch 1."""
