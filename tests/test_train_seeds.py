@@ -23,7 +23,6 @@ from model.train.cli import add_arguments, from_namespace, given, to_argv
 from model.train.embedder import EmbedderArgs
 from model.train.reinforce import ReinforceArgs
 
-ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.fixture(scope="module")
