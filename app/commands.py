@@ -48,6 +48,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
         studies = prepare(settings)
         os.environ.update({"AIRLOC_DATABASE_URL": settings.database_url, "AIRLOC_HOST": settings.host,
                            "AIRLOC_PORT": str(settings.port), "AIRLOC_AGENT_THREADS": str(settings.agent_threads),
+                           "AIRLOC_AGENT_DEVICE": settings.agent_device,
                            "AIRLOC_AGENT_THREAD": "1" if settings.agent_thread else "0",
                            "AIRLOC_STUDIES": json.dumps([str(p) for p in settings.studies])})
     else:
@@ -78,8 +79,11 @@ def cmd_worker(a: argparse.Namespace) -> int:
     import signal
     import threading
 
+    from app.settings import Settings
     from app.worker import HEARTBEAT_S, STALE_AFTER_S, Worker
+    from model.agents import registry
 
+    registry.set_default_device(Settings().agent_device)     # AIRLOC_AGENT_DEVICE: cpu (default), cuda, auto
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     sessions, url = _sessions(a.db)
     worker = Worker(sessions, torch_threads=a.threads,
