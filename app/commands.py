@@ -79,11 +79,9 @@ def cmd_worker(a: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from app.settings import Settings
     from app.worker import HEARTBEAT_S, STALE_AFTER_S, Worker
-    from model.agents import registry
 
-    registry.set_default_device(Settings().agent_device)     # AIRLOC_AGENT_DEVICE: cpu (default), cuda, auto
+    # (agents are placed on AIRLOC_AGENT_DEVICE by model.agents.registry: cpu unless set)
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(name)s %(levelname)s %(message)s")
     sessions, url = _sessions(a.db)
     worker = Worker(sessions, torch_threads=a.threads,

@@ -32,7 +32,6 @@ from app.services.studies import LoadedStudy, open_study, register
 from app.settings import Settings
 from app.storage import StorageProblem, storage_problem
 from app.studies import load_study
-from model.agents import registry
 from app.worker import Worker
 from model.env.grid import action_table
 from model.paths import PROJECT_ROOT
@@ -112,7 +111,6 @@ def _announce(settings: Settings, credentials) -> None:
 def create_app(settings: Settings | None = None, clock: Callable[[], datetime] = utcnow,
                studies: dict[str, LoadedStudy] | None = None) -> FastAPI:
     settings = settings or Settings()
-    registry.set_default_device(settings.agent_device)     # where this process's agents run (cpu by default)
     studies = studies if studies is not None else load_studies(settings)
     database = Database(settings.database_url, pool_size=settings.threads, write_wait_s=settings.write_wait_s,
                         synchronous=settings.sqlite_synchronous)
