@@ -12,7 +12,7 @@ from sqlalchemy import select
 from app import models as m
 from app.db import make_engine, session_factory
 from app.schema import init_schema
-from app.services import assignment, presence, progress
+from app.services import assignment, games, presence, progress
 from app.services import participants as pp
 from app.services.studies import open_study, register
 from app.studies import parse_study
@@ -102,7 +102,7 @@ def test_withdrawn_participants_games_count_as_unplayed(env):
     join_and_assign(study, sessions, clock, "a")
     join_and_assign(study, sessions, clock, "b")
     with sessions() as db:
-        pp.withdraw(db, pp.by_external_id(db, study.id, "w"), clock())
+        games.withdraw(db, pp.by_external_id(db, study.id, "w"), clock())
         db.commit()
     assert set(join_and_assign(study, sessions, clock, "next")) == set(first)
 

@@ -24,8 +24,10 @@ from sqlalchemy.orm import Session
 
 from app import models as m
 from app.db import Database
+from app.services import games
 from app.services import participants as pp
 from app.services import presence
+from app.services import survey
 from app.services.studies import LoadedStudy
 
 
@@ -234,8 +236,6 @@ def questionnaire(database: Database, s: LoadedStudy, cookies, form: dict[str, s
                   now: datetime) -> tuple[Outcome, dict[str, str]]:
     """The questionnaire's answers: stored if they are complete (then the end page), else the
     page again with what is missing (the second value: question id -> problem)."""
-    from app.services import survey
-
     answers, problems = survey.parse(s.definition.questionnaire, form)
     with database.write() as db:
         p = _current(db, s, cookies, now)
@@ -254,5 +254,5 @@ def withdraw(database: Database, s: LoadedStudy, cookies, now: datetime) -> Outc
         p = _current(db, s, cookies, now)
         if p is None:
             return Outcome(url=f"/s/{s.id}")
-        pp.withdraw(db, p, now, s)
+        games.withdraw(db, p, now, s)
         return Outcome(url=where_next(s, p))

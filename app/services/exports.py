@@ -34,6 +34,7 @@ from app import models as m
 from app.services import agent_games as ar
 from app.services import games
 from app.services import population as pop
+from app.services import survey
 from app.services.studies import LoadedStudy
 from model.env.grid import ACTION_NAMES, chebyshev
 from model.io import staged_dir
@@ -342,8 +343,6 @@ class AnswerRow:
 
 
 def _question_text(qid: str) -> str:
-    from app.services import survey
-
     return survey.QUESTIONS[qid].text if qid in survey.QUESTIONS else qid
 
 

@@ -35,6 +35,7 @@ from app import models as m
 from app.errors import ApiError, conflict
 from app.services import participants as pp
 from model.env.grid import ABANDONED, N_ACTIONS, PLAYING, TIMEOUT, GameState, Grid
+from app.services.studies import LoadedStudy
 from model.records import GameSpec
 
 GOAL, SEEN = "goal", "seen"
@@ -296,3 +297,18 @@ def time_used_s(play: m.Play) -> float | None:
 
 def image_url(token: str) -> str:
     return f"/api/img/{token}"
+
+
+def withdraw(db: Session, p: m.Participant, now: datetime, study: LoadedStudy | None = None) -> None:
+    """The participant leaves: a game they are playing ends as abandoned (given the study), their
+    unstarted scored games go back to the pool."""
+    if p.state in (m.WITHDRAWN, m.FINISHED):
+        return
+    p.state = m.WITHDRAWN           # first: the abandoned game must not finish the participant
+    pp.log(db, p, "withdrew", now)
+    if study is not None:
+        end_open_games(db, study, p, now, "withdrew")
+    else:
+        for play in p.plays:
+            if play.status == m.ASSIGNED and not play.practice:
+                play.status = m.RELEASED

@@ -150,23 +150,6 @@ def require_active(p: m.Participant) -> None:
         raise ApiError(409, "finished", "you have finished this study")
 
 
-def withdraw(db: Session, p: m.Participant, now: datetime, study: LoadedStudy | None = None) -> None:
-    """The participant leaves: a game they are playing ends as abandoned (given the study), their
-    unstarted scored games go back to the pool."""
-    from app.services import games
-
-    if p.state in (m.WITHDRAWN, m.FINISHED):
-        return
-    p.state = m.WITHDRAWN           # first: the abandoned game must not finish the participant
-    log(db, p, "withdrew", now)
-    if study is not None:
-        games.end_open_games(db, study, p, now, "withdrew")
-    else:
-        for play in p.plays:
-            if play.status == m.ASSIGNED and not play.practice:
-                play.status = m.RELEASED
-
-
 def pilot_token_ok(db: Session, study: LoadedStudy, token: str | None) -> bool:
     row = db.get(m.Study, study.id)
     return bool(token and row is not None and row.pilot_token

@@ -18,8 +18,11 @@ from sqlalchemy import delete, func, or_, select
 from sqlalchemy.orm import Session
 
 from app import models as m
+from app.services import games
 from app.services import participants as pp
 from app.services import population as pop
+from app.services import survey
+from app.services.statistics import coverage
 from app.services.studies import LoadedStudy
 
 ONLINE_WITHIN = timedelta(minutes=2)
@@ -105,8 +108,6 @@ def pilot_link(db: Session, study: LoadedStudy) -> str | None:
 
 def questionnaire_rows(study: LoadedStudy, p: m.Participant) -> list[tuple[str, str | None]]:
     """(question, answer) of the participant's questionnaire, as asked."""
-    from app.services import survey
-
     if not p.questionnaire:
         return []
     return [(survey.QUESTIONS[k].text if k in survey.QUESTIONS else k, v) for k, v in p.questionnaire.items()]
@@ -115,8 +116,6 @@ def questionnaire_rows(study: LoadedStudy, p: m.Participant) -> list[tuple[str, 
 def agents_status(db: Session, runner, study: LoadedStudy) -> list[dict]:
     """Per agent of the study: its spec, how many of the humans' games and of the evaluation
     list it has played, and its worker job (if any)."""
-    from app.services.statistics import coverage
-
     jobs = {j.agent: j for j in runner.jobs_for(study.id)}
     out = []
     for name, c in coverage(db, study).items():
@@ -135,8 +134,6 @@ def get_participant(db: Session, study: LoadedStudy, participant_id: int) -> m.P
 def withdraw(db: Session, p: m.Participant, now: datetime, study: LoadedStudy | None = None) -> bool:
     """Withdraw on the participant's behalf (e.g. they asked by e-mail). A game they are playing
     ends as abandoned (given the study). False if nothing changed."""
-    from app.services import games
-
     if p.state == m.WITHDRAWN:
         return False
     before = p.state
