@@ -537,3 +537,15 @@ def test_closed_study_takes_no_one_new_but_lets_participants_finish(web):
     assert c.get("/s/t", follow_redirects=False).headers["location"] == "/s/t/instructions"
     assert c.post("/api/s/t/practice").status_code == 200
     assert web.count(m.Participant) == 1
+
+
+def test_the_instructions_lead_back_to_a_running_game(web):
+    """Back from the game page (or a typed address) reaches the instructions while the clock
+    runs: the server sends the participant back to the game."""
+    c = web.client()
+    join(c)
+    g = c.post("/api/s/t/practice").json()
+    assert c.get("/s/t/instructions", follow_redirects=False).status_code == 200     # not yet started
+    c.post(f"/api/games/{g['game']}/start")
+    r = c.get("/s/t/instructions", follow_redirects=False)
+    assert r.status_code == 303 and r.headers["location"] == "/s/t/play"

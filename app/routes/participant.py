@@ -119,7 +119,7 @@ def instructions(study_id: str, request: Request, app: AppState, t: Now, check: 
     s = page_study(request, study_id)
     if isinstance(s, Response):
         return s
-    out = entry.page(app.db, s, request.cookies, t)
+    out = entry.page(app.db, s, request.cookies, t, not_while_playing=True)
     if out.participant is None:
         return show(request, s, out)
     p = out.participant

@@ -167,8 +167,11 @@ def resume(database: Database, s: LoadedStudy, form, now: datetime) -> Outcome:
         return Outcome(url=where_next(s, p), cookie=secret)
 
 
-def page(database: Database, s: LoadedStudy, cookies, now: datetime, want: str | None = None) -> Outcome:
-    """A page of the study for the participant of this browser (`want`: the state it needs)."""
+def page(database: Database, s: LoadedStudy, cookies, now: datetime, want: str | None = None,
+         not_while_playing: bool = False) -> Outcome:
+    """A page of the study for the participant of this browser (`want`: the state it needs).
+    `not_while_playing`: a page that is no place to be while a game's clock runs (Back from the
+    game to the instructions): the game page instead."""
     with database.write() as db:
         p = _current(db, s, cookies, now)
         if p is None:
@@ -177,6 +180,8 @@ def page(database: Database, s: LoadedStudy, cookies, now: datetime, want: str |
             return Outcome(url=where_next(s, p) if want != m.WITHDRAWN else f"/s/{s.id}")
         if want is None and p.state in (m.FINISHED, m.WITHDRAWN):
             return Outcome(url=where_next(s, p))
+        if not_while_playing and any(x.status == m.STARTED for x in p.plays):
+            return Outcome(url=f"/s/{s.id}/play")
         return Outcome(participant=p)
 
 
