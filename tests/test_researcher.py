@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import re
+from urllib.parse import unquote_plus
 import warnings
 import zipfile
 from pathlib import Path
@@ -326,3 +327,19 @@ def test_open_and_close_from_the_command_line(dataset, tmp_path, capsys):
     c.post("/researcher/studies/t/open", data={"csrf": csrf, "open": "0"})
     assert 'id="btn-open"' in c.get("/researcher/studies/t").text
     assert csrf_of(c.get("/researcher").text) == csrf
+
+
+def test_a_new_resume_code_lets_the_participant_continue_in_another_browser(dataset, tmp_path):
+    app = make_app(tmp_path, dataset)
+    a = TestClient(app, base_url="http://testserver")
+    a.post("/s/t/consent", data={"decision": "accept", "participant": "lost"})
+    c, csrf = researcher_client(app)
+    with app.state.sessions() as db:
+        pid = db.scalar(select(m.Participant.id).where(m.Participant.external_id == "lost"))
+    assert 'id="btn-resume-code"' in c.get(f"/researcher/studies/t/participants/{pid}").text
+    r = c.post(f"/researcher/studies/t/participants/{pid}/resume-code", data={"csrf": csrf}, follow_redirects=False)
+    code = re.search(r"new resume code ([A-Z0-9]{4}-[A-Z0-9]{4})", unquote_plus(r.headers["location"])).group(1)
+    b = TestClient(app, base_url="http://testserver")
+    r = b.post("/s/t/resume", data={"participant": "lost", "resume_code": code}, follow_redirects=False)
+    assert r.status_code == 303 and b.get("/api/s/t/session").status_code == 200
+    assert c.post(f"/researcher/studies/t/participants/{pid}/resume-code", data={"csrf": "wrong"}).status_code == 403
