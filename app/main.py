@@ -83,21 +83,32 @@ def prepare(settings: Settings, clock: Callable[[], datetime] = utcnow) -> dict[
     studies = load_studies(settings)
     database = Database(settings.database_url, pool_size=2)
     try:
-        init_schema(database.engine)
-        with database.write() as db:
-            for s in studies.values():
-                register(db, s, clock())
-                agent_games.register_agents(db, s, clock())
-            credentials = researcher_auth.bootstrap(db, settings, clock())
+        _set_up(database, studies, settings, clock)
     finally:
         database.dispose()
-    _announce(settings, credentials)
     return studies
 
 
 def app_from_environment() -> FastAPI:
     """One worker's app (`airloc serve --workers N`): settings from AIRLOC_* variables."""
     return create_app(Settings())
+
+
+def _set_up(database: Database, studies: dict[str, LoadedStudy], settings: Settings,
+            clock: Callable[[], datetime], sweep_now: bool = False):
+    """The schema, each study's row and agents, the researcher's credentials (the password
+    printed once if generated); with `sweep_now`, games left running are ended first."""
+    init_schema(database.engine)
+    database.check_writable()         # a read-only database: one line now, not at the first move
+    with database.write() as db:
+        for s in studies.values():
+            register(db, s, clock())
+            agent_games.register_agents(db, s, clock())
+        if sweep_now:
+            sweep.run(db, studies, clock())
+        credentials = researcher_auth.bootstrap(db, settings, clock())
+    _announce(settings, credentials)
+    return credentials
 
 
 def _announce(settings: Settings, credentials) -> None:
@@ -114,15 +125,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
     studies = studies if studies is not None else load_studies(settings)
     database = Database(settings.database_url, pool_size=settings.threads, write_wait_s=settings.write_wait_s,
                         synchronous=settings.sqlite_synchronous)
-    init_schema(database.engine)
-    database.check_writable()
-    with database.write() as db:
-        for s in studies.values():
-            register(db, s, clock())
-            agent_games.register_agents(db, s, clock())
-        sweep.run(db, studies, clock())
-        credentials = researcher_auth.bootstrap(db, settings, clock())
-    _announce(settings, credentials)
+    credentials = _set_up(database, studies, settings, clock, sweep_now=True)
     # The agents' games are jobs in the database; this process plays them in a thread unless
     # told not to (then `airloc worker` processes do). The thread starts with the server, or
     # when this process first queues a job (apps driven without their lifespan, as in tests).

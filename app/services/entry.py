@@ -96,22 +96,33 @@ def _is_closed(db: Session, s: LoadedStudy) -> bool:
     return row is not None and not row.is_open
 
 
+def _gate(db: Session, s: LoadedStudy, cookies, who: pp.Identity, params, now: datetime
+          ) -> tuple[bool, Outcome | None]:
+    """Whether this browser may join now: (pilot run?, where to send it instead, if anywhere).
+    A browser that has joined goes on; a known id without this browser's cookie must resume
+    with its code; a closed study takes only pilots."""
+    p = _current(db, s, cookies, now)
+    if p is not None and (who.external_id is None or who.external_id == p.external_id):
+        return False, Outcome(url=where_next(s, p))
+    if who.external_id is not None and pp.by_external_id(db, s.id, who.external_id) is not None:
+        return False, Outcome(page="resume", identity=who.form_fields())
+    pilot, refused = _pilot(db, s, params)
+    if refused is not None:
+        return pilot, refused
+    if _is_closed(db, s) and not pilot:
+        return pilot, Outcome(page="closed")
+    return pilot, None
+
+
 def entry(database: Database, s: LoadedStudy, cookies, params, now: datetime) -> Outcome:
     try:
         who = pp.identity_from(params)
     except ValueError as e:
         return _invalid(e)
     with database.write() as db:
-        p = _current(db, s, cookies, now)
-        if p is not None and (who.external_id is None or who.external_id == p.external_id):
-            return Outcome(url=where_next(s, p))
-        if who.external_id is not None and pp.by_external_id(db, s.id, who.external_id) is not None:
-            return Outcome(page="resume", identity=who.form_fields())
-        pilot, refused = _pilot(db, s, params)
-        if refused is not None:
-            return refused
-        if _is_closed(db, s) and not pilot:
-            return Outcome(page="closed")
+        pilot, stop = _gate(db, s, cookies, who, params, now)
+        if stop is not None:
+            return stop
         fields = who.form_fields() | ({"pilot": params.get("pilot")} if pilot else {})
         return Outcome(page="consent", identity=fields)
 
@@ -131,16 +142,9 @@ def consent(database: Database, s: LoadedStudy, cookies, form, now: datetime, us
         return _invalid(e)
     try:
         with database.write() as db:
-            p = _current(db, s, cookies, now)
-            if p is not None and (who.external_id is None or who.external_id == p.external_id):
-                return Outcome(url=where_next(s, p))             # this browser has joined already
-            if who.external_id is not None and pp.by_external_id(db, s.id, who.external_id) is not None:
-                return Outcome(page="resume", identity=who.form_fields())
-            pilot, refused = _pilot(db, s, form)
-            if refused is not None:
-                return refused
-            if _is_closed(db, s) and not pilot:
-                return Outcome(page="closed")
+            pilot, stop = _gate(db, s, cookies, who, form, now)
+            if stop is not None:
+                return stop
             p, secret, _ = pp.consent(db, s, who, now, user_agent, pilot=pilot)
             return Outcome(url=where_next(s, p), cookie=secret)
     except IntegrityError:      # the same id consented at this moment in another request (PostgreSQL)

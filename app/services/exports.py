@@ -31,6 +31,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app import models as m
+from app.schemas import EVENT_KINDS
 from app.services import agent_games as ar
 from app.services import games
 from app.services import population as pop
@@ -303,8 +304,7 @@ class EventRow:
     number: int | None
 
 
-PAGE_KINDS = ("page_load", "reload", "focus_lost", "focus_back", "hidden", "visible", "unload", "game_shown",
-              "result_shown", "device")
+PAGE_KINDS = EVENT_KINDS       # what a page may send; every other kind is the server's
 
 EVENT_COLUMNS = [
     Column("study", "string", "human", "study id", lambda r: r.e.study_id),

@@ -33,6 +33,13 @@ def participant(db: Session, s: LoadedStudy, cookies: Mapping[str, str]) -> m.Pa
     return p
 
 
+def seen(db: Session, s: LoadedStudy, cookies: Mapping[str, str], now: datetime) -> m.Participant:
+    """The participant of this browser, marked as seen now."""
+    p = participant(db, s, cookies)
+    presence.touch(db, s, p, now)
+    return p
+
+
 def own_play(db: Session, studies: Mapping[str, LoadedStudy], token: str,
              cookies: Mapping[str, str]) -> tuple[m.Play, LoadedStudy, m.Participant]:
     """The game named by `token`, if it belongs to the participant of this browser."""
@@ -58,23 +65,20 @@ def own_play(db: Session, studies: Mapping[str, LoadedStudy], token: str,
 
 def session_view(database: Database, s: LoadedStudy, cookies, now: datetime) -> dict[str, Any]:
     with database.write() as db:
-        p = participant(db, s, cookies)
-        presence.touch(db, s, p, now)
+        p = seen(db, s, cookies, now)
         return progress.session_view(db, s, p, now)
 
 
 def new_practice(database: Database, s: LoadedStudy, cookies, now: datetime) -> dict[str, Any]:
     with database.write() as db:
-        p = participant(db, s, cookies)
-        presence.touch(db, s, p, now)
+        p = seen(db, s, cookies, now)
         play = progress.begin_practice(db, s, p, now)
         return progress.game_view(db, s, p, play, now)
 
 
 def begin_scored(database: Database, s: LoadedStudy, cookies, now: datetime) -> dict[str, Any]:
     with database.write() as db:
-        p = participant(db, s, cookies)
-        presence.touch(db, s, p, now)
+        p = seen(db, s, cookies, now)
         progress.begin_scored(db, s, p, now)
         return progress.session_view(db, s, p, now)
 
@@ -82,8 +86,7 @@ def begin_scored(database: Database, s: LoadedStudy, cookies, now: datetime) -> 
 def page_event(database: Database, s: LoadedStudy, cookies, kind: str, game: str | None,
                client_ms: float | None, detail: dict | None, now: datetime) -> None:
     with database.write() as db:
-        p = participant(db, s, cookies)
-        presence.touch(db, s, p, now)
+        p = seen(db, s, cookies, now)
         play = None
         if game is not None:
             play = db.scalar(select(m.Play).where(m.Play.token == game))
