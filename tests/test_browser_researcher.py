@@ -139,9 +139,10 @@ def test_researcher_pages_in_the_browser(server, browser):
                               ".reduce((s, d) => s + parseFloat(d.title.split(': ')[1]), 0)")
         assert abs(total - 100) < 0.5, (side, total)
         assert page.locator(f"#col-{side} .pc.taken").count() == 1
+    n = int(page.inner_text("#step-label").split(" of ")[1])   # a game won in one move has one step
     page.click("#btn-next")
     page.click("#btn-next")
-    assert page.inner_text("#step-label").startswith("step 2 of ")
+    assert page.inner_text("#step-label").startswith(f"step {min(2, n)} of ")
     page.wait_for_function("() => [...document.querySelectorAll('.seen img')]"
                            ".every(i => i.complete && i.naturalWidth === 48)")     # the patches each saw, and the goal
     shot(page, "r05-replay-step2")
