@@ -166,6 +166,24 @@ def start_server(args, tmp: Path) -> tuple[subprocess.Popen, str, str]:
     raise RuntimeError("the server did not answer within 60 s")
 
 
+def tree_cpu_s(pids: list[int]) -> float:
+    """CPU seconds (user + system) used so far by these processes and their children (Linux /proc)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    stats = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                f = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            stats[int(d.name)] = (int(f[1]), (int(f[11]) + int(f[12])) / tick)     # ppid, utime + stime
+    keep, total = set(pids), 0.0
+    for pid, (ppid, _) in sorted(stats.items()):
+        if ppid in keep:
+            keep.add(pid)
+    return sum(cpu for pid, (_, cpu) in stats.items() if pid in keep)
+
+
 def stored_moves(db: str) -> int:
     from sqlalchemy import create_engine, text
 
@@ -216,9 +234,12 @@ def main() -> None:
                 worker = subprocess.Popen([sys.executable, "-m", "app.cli", "worker", "--db", db],
                                           cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         load_before = os.getloadavg()
+        servers = [p.pid for p in (proc, worker) if p is not None]
+        cpu_before = tree_cpu_s(servers)
         try:
             st, wall = asyncio.run(run(args, base))
             load_after = os.getloadavg()
+            server_cpu = tree_cpu_s(servers) - cpu_before
             t = time.perf_counter()
             try:        # is the server still answering once the participants have gone?
                 r = httpx.get(base + "/researcher/login", timeout=30)
@@ -249,6 +270,10 @@ def main() -> None:
         "endpoints": {k: {"n": len(v), "p50_ms": pct(v, 0.5), "p95_ms": pct(v, 0.95), "p99_ms": pct(v, 0.99),
                           "max_ms": round(max(v) * 1000, 1)} for k, v in sorted(st.lat.items())},
         "requests_per_s": round(sum(len(v) for v in st.lat.values()) / wall, 1),
+        # the server's (and agent worker's) own CPU time over the run, per request answered
+        "server_cpu_s": round(server_cpu, 1) if servers else None,
+        "server_cpu_ms_per_request": round(1000 * server_cpu / max(1, sum(len(v) for v in st.lat.values())), 2)
+        if servers else None,
         "researcher_page_after_ms": researcher_ms,
         "sigterm_stopped_server": all(stopped) if stopped else None,
         "loadavg_before": [round(x, 2) for x in load_before], "loadavg_after": [round(x, 2) for x in load_after],

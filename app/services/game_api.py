@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session, joinedload, selectinload
 from app import models as m
 from app.db import Database
 from app.errors import ApiError, not_found
-from app.services import games, progress
+from app.services import games, next_move, progress
 from app.services import participants as pp
 from app.services import presence
 from app.services.studies import LoadedStudy
@@ -128,9 +128,15 @@ def start(database: Database, studies, token: str, cookies, now: datetime) -> di
 def move(database: Database, studies, token: str, cookies, step: int, action: int, reaction_ms: float | None,
          now: datetime) -> dict[str, Any]:
     """One move, committed before the answer. A move after the deadline is refused, and the
-    refusal itself is kept: the game ends as timed out and the late move is logged."""
+    refusal itself is kept: the game ends as timed out and the late move is logged.
+
+    The ordinary move (the next step of a running game, in time) is played in SQL Core
+    (app/services/next_move.py); every other case by games.move through the ORM."""
     refused: ApiError | None = None
     with database.write() as db:
+        fast = next_move.try_move(db, studies, token, cookies, step, action, reaction_ms, now)
+        if fast is not None:
+            return {**fast, "repeated": False}
         play, s, p = own_play(db, studies, token, cookies)
         presence.touch(db, s, p, now)
         try:

@@ -247,52 +247,71 @@ def move(db: Session, play: m.Play, grid: Grid, step: int, action: int, reaction
 
 def view(db: Session, play: m.Play, grid: Grid, now: datetime, scored_index: int | None = None,
          scored_total: int | None = None, png: Callable[[tuple[int, int]], bytes] | None = None) -> dict[str, Any]:
-    """What the participant's browser may know about this game, and nothing more.
+    """What the participant's browser may know about this game, and nothing more (`render`)."""
+    running = play.status not in (m.ASSIGNED, m.RELEASED)
+    return render(grid, token=play.token, practice=play.practice, status=play.status,
+                  max_moves=play.game.max_moves, time_limit_s=play.time_limit_s,
+                  state=state_of(play, grid) if running else None,
+                  tokens=[(t.role, t.row, t.col, t.token) for t in play.tokens],
+                  time_left=time_left_s(play, now) if play.status == m.STARTED else None,
+                  time_used=time_used_s(play), number=scored_index, of=scored_total, png=png)
+
+
+def render(grid: Grid, *, token: str, practice: bool, status: str, max_moves: int, time_limit_s: float | None,
+           state: GameState | None, tokens, time_left: float | None, time_used: float | None,
+           number: int | None, of: int | None, png: Callable[[tuple[int, int]], bytes] | None) -> dict[str, Any]:
+    """The game view from plain values (the ORM path, `view`, and the Core move path,
+    app/services/next_move.py, both end here). `tokens`: (role, row, col, token) rows.
 
     With `png` (a cell's patch image), the current patch also comes inline as a data URI: the
     browser shows it without a second request after every move (the most frequent request of a
     study otherwise), and keeps it for the map and the move buttons."""
     out: dict[str, Any] = {
-        "game": play.token, "practice": play.practice, "status": play.status,
-        "number": scored_index, "of": scored_total,
+        "game": token, "practice": practice, "status": status,
+        "number": number, "of": of,
         "grid": {"rows": grid.rows, "cols": grid.cols},
-        "max_moves": play.game.max_moves, "time_limit_s": play.time_limit_s,
+        "max_moves": max_moves, "time_limit_s": time_limit_s,
     }
-    if play.status in (m.ASSIGNED, m.RELEASED):
+    if state is None:
         return out
-    state = state_of(play, grid)
-    tokens, goal = {}, None
-    for t in play.tokens:
-        if t.role == SEEN:
-            tokens[(t.row, t.col)] = t.token
-        elif t.role == GOAL:
-            goal = t.token
-    left = time_left_s(play, now) if play.status == m.STARTED else None
+    seen, goal = {}, None
+    for role, row, col, tok in sorted(tokens, key=lambda t: t[3]):     # (the relationship's order)
+        if role == SEEN:
+            seen[(row, col)] = tok
+        elif role == GOAL:
+            goal = tok
     out.update({
         "moves_made": state.moves_made, "moves_left": state.moves_left,
-        "time_left_ms": None if left is None else int(left * 1000),
+        "time_left_ms": None if time_left is None else int(time_left * 1000),
         "position": list(state.position), "start": list(state.path[0]),
         "on_area": grid.inside(state.position),
         "path": [list(c) for c in state.path],
-        "current_image": image_url(tokens[state.position]),
-        "current_image_data": None if png is None else
-        "data:image/png;base64," + base64.b64encode(png(state.position)).decode("ascii"),
+        "current_image": image_url(seen[state.position]),
+        "current_image_data": None if png is None else data_uri(png(state.position)),
         "goal_image": image_url(goal),
-        "seen": [{"cell": list(c), "image": image_url(t)} for c, t in tokens.items()],
+        "seen": [{"cell": list(c), "image": image_url(t)} for c, t in seen.items()],
         "outcome": None if state.outcome == PLAYING else state.outcome,
     })
-    if play.status == m.DONE:
-        out["time_used_s"] = round(time_used_s(play), 1)
+    if status == m.DONE:
+        out["time_used_s"] = round(time_used, 1)
     return out
+
+
+def data_uri(png: bytes) -> str:
+    return "data:image/png;base64," + base64.b64encode(png).decode("ascii")
 
 
 def time_used_s(play: m.Play) -> float | None:
     """A human game's time on the clock: start to end, at most the time limit. The one
     definition the game view, the statistics and the exports use."""
-    if play.started_at is None or play.ended_at is None:
+    return clock_used_s(play.started_at, play.ended_at, play.time_limit_s)
+
+
+def clock_used_s(started_at: datetime | None, ended_at: datetime | None, time_limit_s: float | None) -> float | None:
+    if started_at is None or ended_at is None:
         return None
-    used = (play.ended_at - play.started_at).total_seconds()
-    return min(used, play.time_limit_s) if play.time_limit_s else used
+    used = (ended_at - started_at).total_seconds()
+    return min(used, time_limit_s) if time_limit_s else used
 
 
 def image_url(token: str) -> str:

@@ -1,0 +1,129 @@
+"""The ordinary move has two implementations: SQL Core (app/services/next_move.py, the fast path)
+and the ORM (games.move, every other case). Random studies played both ways, with the same
+clock and the same assignment, must give the same answers and store the same rows."""
+
+from __future__ import annotations
+
+import random
+import warnings
+
+import pytest
+from sqlalchemy import select
+
+warnings.filterwarnings("ignore", message=".*httpx.*", category=DeprecationWarning)
+from fastapi.testclient import TestClient  # noqa: E402
+
+from app import models as m  # noqa: E402
+from app.main import create_app  # noqa: E402
+from app.services import assignment, next_move  # noqa: E402
+from app.settings import Settings  # noqa: E402
+from app.testing import FakeClock, build_test_dataset, study_toml  # noqa: E402
+from pgtest import db_url  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return build_test_dataset(tmp_path_factory.mktemp("data"))
+
+
+def normal(view: dict) -> dict:
+    """A game view without its random names (tokens), which differ from run to run."""
+    v = {k: x for k, x in view.items() if k not in ("game", "current_image", "goal_image", "seen")}
+    if "seen" in view:
+        v["seen"] = sorted(tuple(s["cell"]) for s in view["seen"])
+    return v
+
+
+def play_study(tmp_path, dataset, monkeypatch, seed: int, fast: bool, store_practice: bool = True):
+    """One participant plays a practice game and every scored game with random moves, pauses,
+    retried and late moves. Returns (the answers, the stored rows)."""
+    rng = random.Random(seed)
+    pick = random.Random(seed + 1000)          # the assignment's draws, the same in both runs
+    for name in ("random", "shuffle", "choice", "sample", "randrange"):
+        monkeypatch.setattr(assignment._rng, name, getattr(pick, name))
+    if not fast:
+        monkeypatch.setattr(next_move, "try_move", lambda *a, **k: None)
+    clock = FakeClock()
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    f = tmp_path / "study.toml"
+    f.write_text(study_toml(dataset.path, time_limit_s=20, store_practice=store_practice))
+    app = create_app(Settings(database_url=db_url(tmp_path), studies=[f]), clock=clock)
+    c = TestClient(app, base_url="http://testserver")
+    c.post("/s/t/consent", data={"decision": "accept", "participant": "p1"}, follow_redirects=False)
+    answers = []
+
+    def play(g: dict) -> None:
+        g = c.post(f"/api/games/{g['game']}/start").json()
+        answers.append(normal(g))
+        while g["status"] == "playing":
+            clock.advance(rng.choice([0.4, 1.5, 3.0, 11.0]))       # 11 s: the last-seen time is written
+            step = g["moves_made"]
+            r = c.post(f"/api/games/{g['game']}/moves", json={"step": step, "action": rng.randrange(8),
+                                                               "reaction_ms": rng.choice([None, 420.5])})
+            answers.append((r.status_code, normal(r.json()) if r.status_code == 200 else r.json()))
+            if r.status_code != 200:                              # time up: the game is over
+                g = c.get(f"/api/games/{g['game']}").json()
+                answers.append(normal(g))
+                break
+            if rng.random() < 0.2:                                # a retried request
+                again = c.post(f"/api/games/{g['game']}/moves", json={"step": step, "action": 0})
+                answers.append((again.status_code, again.json().get("error")))
+            g = r.json()
+
+    play(c.post("/api/s/t/practice").json())
+    c.post("/api/s/t/scored")
+    while (s := c.get("/api/s/t/session").json()).get("current") is not None:
+        play(s["current"])
+    answers.append(s)
+    with app.state.sessions() as db:
+        rows = {
+            "moves": db.execute(select(m.Play.ordinal, m.Move.step, m.Move.action, m.Move.from_row, m.Move.from_col,
+                                       m.Move.to_row, m.Move.to_col, m.Move.outcome, m.Move.server_at,
+                                       m.Move.reaction_ms, m.Move.time_left_s, m.Move.probs, m.Move.think_ms)
+                                .join(m.Play).order_by(m.Play.ordinal, m.Move.step)).all(),
+            "plays": db.execute(select(m.Play.ordinal, m.Play.game_key, m.Play.status, m.Play.outcome,
+                                       m.Play.n_moves, m.Play.final_row, m.Play.final_col, m.Play.started_at,
+                                       m.Play.ended_at).order_by(m.Play.ordinal)).all(),
+            "tokens": db.execute(select(m.Play.ordinal, m.PatchToken.role, m.PatchToken.row, m.PatchToken.col)
+                                 .join(m.Play, m.Play.id == m.PatchToken.play_id)
+                                 .order_by(m.Play.ordinal, m.PatchToken.role, m.PatchToken.row,
+                                           m.PatchToken.col)).all(),
+            "participant": db.execute(select(m.Participant.state, m.Participant.last_seen_at,
+                                             m.Participant.finished_at)).all(),
+            "events": db.execute(select(m.Event.kind, m.Event.at, m.Event.play_id, m.Event.detail)
+                                 .order_by(m.Event.at, m.Event.kind)).all(),
+        }
+    app.state.sessions.dispose()
+    return answers, rows
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3, 4])
+def test_fast_and_orm_moves_agree(tmp_path, dataset, monkeypatch, seed):
+    fast = play_study(tmp_path / "fast", dataset, monkeypatch, seed, fast=True, store_practice=seed % 2 == 0)
+    monkeypatch.undo()
+    slow = play_study(tmp_path / "slow", dataset, monkeypatch, seed, fast=False, store_practice=seed % 2 == 0)
+    assert fast[0] == slow[0]
+    for table in fast[1]:
+        assert fast[1][table] == slow[1][table], table
+    assert fast[1]["participant"][0].state == m.FINISHED
+    assert any(x[0] == 200 for x in fast[0] if isinstance(x, tuple))
+
+
+def test_fast_path_is_taken(tmp_path, dataset, monkeypatch):
+    """The ordinary move goes through the Core path (the equality above would hold trivially
+    if it never did)."""
+    taken = []
+    real = next_move.try_move
+    monkeypatch.setattr(next_move, "try_move", lambda *a, **k: taken.append(r := real(*a, **k)) or r)
+    f = tmp_path / "study.toml"
+    f.write_text(study_toml(dataset.path))
+    app = create_app(Settings(database_url=db_url(tmp_path), studies=[f]), clock=FakeClock())
+    c = TestClient(app, base_url="http://testserver")
+    c.post("/s/t/consent", data={"decision": "accept", "participant": "p1"}, follow_redirects=False)
+    g = c.post(f"/api/games/{c.post('/api/s/t/practice').json()['game']}/start").json()
+    assert c.post(f"/api/games/{g['game']}/moves", json={"step": 0, "action": 2}).status_code == 200
+    assert c.post(f"/api/games/{g['game']}/moves", json={"step": 0, "action": 2}).json()["repeated"] is True
+    other = TestClient(app, base_url="http://testserver")
+    assert other.post(f"/api/games/{g['game']}/moves", json={"step": 1, "action": 2}).status_code == 401
+    assert [x is not None for x in taken] == [True, False, False]
+    app.state.sessions.dispose()
