@@ -1,6 +1,8 @@
 """The one game record: what a game is, and what any actor (human or agent) did in it.
 
-Evaluation tables, study statistics, CSV exports and replays all read these records.
+Evaluation tables, study statistics, CSV exports and replays all read these records. What one
+game's record says (success, moves, final cell, residual distance, step ratio, time used) is
+defined here once, as properties; `model.eval.metrics` aggregates them over games.
 """
 
 from __future__ import annotations
@@ -9,7 +11,7 @@ import json
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-from model.rules import SUCCESS, TIMEOUT, Cell, chebyshev
+from model.rules import ABANDONED, SUCCESS, TIMEOUT, Cell, chebyshev
 
 # A trajectory that stopped before its game ended (a policy probed along a shorter forced path,
 # a stored game still in play): not an outcome of the rules, only of a record.
@@ -61,10 +63,17 @@ class Trajectory:
     steps: list[Step] = field(default_factory=list)
     outcome: str = ""          # an Outcome value (success | out_of_moves | timeout | abandoned), or UNFINISHED
     practice: bool = False
+    clock_s: float | None = None   # humans: seconds on the game's clock, start to end (at most the limit)
 
     @property
     def success(self) -> bool:
         return self.outcome == SUCCESS
+
+    @property
+    def result(self) -> bool | None:
+        """Success (True) or failure (False) of a game that ended by the rules; None for a game
+        abandoned (the player left mid-game: neither) or not ended."""
+        return None if self.outcome in (ABANDONED, UNFINISHED, "") else self.success
 
     @property
     def timed_out(self) -> bool:
@@ -83,9 +92,31 @@ class Trajectory:
         return chebyshev(self.final_cell, self.game.goal)
 
     @property
+    def jumped(self) -> bool:
+        """A Global-baseline game: one jump (action -1) instead of walking moves."""
+        return any(s.action < 0 for s in self.steps)
+
+    @property
     def step_ratio(self) -> float | None:
-        """The fewest possible moves (Chebyshev distance) over the moves used, in (0, 1]; successful games only."""
-        return self.game.difficulty / self.n_steps if self.success and self.n_steps else None
+        """The fewest possible moves (Chebyshev distance) over the moves made, in (0, 1], 1 = a
+        shortest path; successful walking games only (a jump is not a path: d / 1 would exceed 1)."""
+        if not self.success or self.jumped or not self.steps:
+            return None
+        return self.game.difficulty / self.n_steps
+
+    @property
+    def moves_per_distance(self) -> float | None:
+        """Moves made / Chebyshev distance (>= 1), on the games that have a step ratio (its inverse view)."""
+        return None if self.step_ratio is None else self.n_steps / self.game.difficulty
+
+    @property
+    def time_used_s(self) -> float | None:
+        """Seconds the game took: a human's time on the clock (`clock_s`); an agent's total time to
+        choose its moves, to the microsecond. None when neither was measured."""
+        if self.clock_s is not None:
+            return self.clock_s
+        ms = [s.think_ms for s in self.steps if s.think_ms is not None]
+        return round(sum(ms) / 1000, 6) if ms else None
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -102,7 +133,7 @@ class Trajectory:
         steps = [Step(**{**s, "from_cell": tuple(s["from_cell"]), "to_cell": tuple(s["to_cell"])})
                  for s in d["steps"]]
         return cls(actor=d["actor"], actor_kind=d["actor_kind"], game=GameSpec(**g), steps=steps,
-                   outcome=d["outcome"], practice=d.get("practice", False))
+                   outcome=d["outcome"], practice=d.get("practice", False), clock_s=d.get("clock_s"))
 
 
 def save_trajectories(path, trajectories: list[Trajectory]) -> None:

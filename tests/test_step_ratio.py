@@ -51,6 +51,7 @@ def test_a_jump_has_no_step_ratio():
     g = GameSpec("h" * 16, "area", (0, 0), (2, 2), 10, None, "test")
     t = Trajectory("global", "agent", g, [Step(0, (0, 0), -1, (2, 2), think_ms=1.0)], "success")
     assert step_ratio(t) is None and moves_per_distance(t) is None
+    assert t.step_ratio is None and t.moves_per_distance is None      # the record's own properties agree
     s = summarize([t])
     assert s.success_pct == 100.0 and s.step_ratio is None and s.steps == 1.0
 

@@ -21,6 +21,7 @@ from app.errors import ApiError, not_found
 from app.researcher_deps import PageError, Researcher, RStudy, checked_form
 from app.services import agent_games as ar
 from app.services import exports as ex
+from app.services import games
 from app.services import participants as pp
 from app.services import population as pop
 from app.services import replay as rp
@@ -164,7 +165,7 @@ def participant_page(request: Request, pid: int, st: RStudy, s: Researcher, app:
         p = _participant(db, st, pid)
         plays = sorted(p.plays, key=lambda x: x.ordinal)
         return render(request, "participant.html", s, st=st, p=p, line=rs.participant_line(db, st, p, t), plays=plays,
-                      events=rs.events_of(db, p), done=done, time_used=stats.time_used_s,
+                      events=rs.events_of(db, p), done=done, time_used=games.time_used_s,
                       numbers=scored_numbers(p), questions=rs.questionnaire_rows(st, p))
 
 
@@ -240,7 +241,7 @@ def games_page(request: Request, st: RStudy, s: Researcher, app: AppState, diffi
                       people=rs.participant_ids(db, st), difficulties=sorted(st.scored_pool), outcomes=OUTCOMES,
                       f={"difficulty": difficulty, "outcome": outcome, "participant": participant,
                          "practice": practice},
-                      time_used=stats.time_used_s)
+                      time_used=games.time_used_s)
 
 
 def default_agent(names: list[str]) -> str:
@@ -253,15 +254,9 @@ def scored_numbers(p: m.Participant | None) -> dict[int, str]:
     participant saw "Game k of n"), practice games P1, P2..."""
     if p is None:
         return {}
-    out, k, j = {}, 0, 0
-    for x in sorted(p.plays, key=lambda x: x.ordinal):
-        if x.practice:
-            j += 1
-            out[x.id] = f"P{j}"
-        elif x.status != m.RELEASED:
-            k += 1
-            out[x.id] = str(k)
-    return out
+    practice = sorted((x for x in p.plays if x.practice), key=lambda x: x.ordinal)
+    return {**{x.id: f"P{j + 1}" for j, x in enumerate(practice)},
+            **{x.id: str(k + 1) for k, x in enumerate(pp.scored_slots(p))}}
 
 
 def _human_play(db, st: LoadedStudy, play_id: int) -> m.Play:
@@ -286,7 +281,7 @@ def replay_page(request: Request, play_id: int, st: RStudy, s: Researcher, app: 
 def replay_api(play_id: int, st: RStudy, s: Researcher, app: AppState, agent: str = ""):
     with app.db.read() as db:       # read what is needed, then let go of the database while agents play
         p = _human_play(db, st, play_id)
-        human, used = trajectory(p), stats.time_used_s(p)
+        human = trajectory(p)
         names = ar.agent_names(db, st)
     if agent and agent not in names:
         raise not_found(f"study {st.id!r} has no agent {agent!r} (agents: {', '.join(names) or 'none'})")
@@ -301,7 +296,7 @@ def replay_api(play_id: int, st: RStudy, s: Researcher, app: AppState, agent: st
             error = f"no distribution along the human's path: {e}"
         except Exception as e:  # noqa: BLE001 - shown on the page; the replay still shows the human
             error = f"{name} could not play this game: {type(e).__name__}: {e}"
-    return rp.replay_view(st, p, human, used, agent_traj, error, probe, names, name)
+    return rp.replay_view(st, p, human, agent_traj, error, probe, names, name)
 
 
 def _png(data: bytes) -> Response:

@@ -39,7 +39,8 @@ from sqlalchemy.orm import Session
 
 from app import models as m
 from app.db import Busy, Database
-from app.services.records import store_trajectory, trajectory
+from app.services.population import Selection
+from app.services.records import human_plays, store_trajectory, trajectory
 from app.services.studies import LoadedStudy
 from app.studies import StudyError
 from model.agents.base import Agent
@@ -102,12 +103,15 @@ def spec_from_game_row(g: m.Game, time_limit_s: float | None) -> GameSpec:
                     time_limit_s, g.split)
 
 
+# whose games the agents play: everyone's who has not withdrawn, pilot runs too (so that a
+# comparison with them, when asked for, has its agents' games)
+AGENTS_PLAY_FOR = Selection("all", include_pilot=True)
+
+
 def human_games(db: Session, study: LoadedStudy) -> list[GameSpec]:
     """The scored games the study's participants finished (withdrawn participants left out)."""
-    rows = db.scalars(select(m.Game).where(m.Game.key.in_(
-        select(m.Play.game_key).join(m.Participant, m.Play.participant_id == m.Participant.id)
-        .where(m.Play.study_id == study.id, m.Play.actor_kind == m.HUMAN, m.Play.practice.is_(False),
-               m.Play.status == m.DONE, m.Participant.state != m.WITHDRAWN))).order_by(m.Game.key))
+    keys = human_plays(study.id, AGENTS_PLAY_FOR).with_only_columns(m.Play.game_key)
+    rows = db.scalars(select(m.Game).where(m.Game.key.in_(keys)).order_by(m.Game.key))
     return [study.by_key.get(g.key) or spec_from_game_row(g, study.definition.games.time_limit_s) for g in rows]
 
 

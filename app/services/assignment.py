@@ -63,7 +63,7 @@ def assign_scored(db: Session, study: LoadedStudy, p: m.Participant, now: dateti
     """Give `p` scored games up to the study's mix (all of it at first, the released part on return)."""
     lock_study(db, study)
     release_abandoned(db, study, now)
-    held = [x for x in p.plays if not x.practice and x.status != m.RELEASED]
+    held = pp.scored_slots(p)
     held_keys = {x.game_key for x in held}
     held_by_d = Counter(db.get(m.Game, k).difficulty for k in held_keys)
     seen_areas = {db.get(m.Game, x.game_key).area_id for x in p.plays}

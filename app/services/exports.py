@@ -3,13 +3,18 @@ participants, page and study events, questionnaire answers, and a data dictionar
 every column of them; `selection.txt` says which participants and games the files hold.
 
 Human and agent rows share one schema (`actor_kind` says which; columns that only one kind
-has are empty for the other). By default the files hold completed participants only
-(`app.services.population`), and practice games, withdrawn participants and pilot runs are
-left out; with `participants="all"`, `include_practice`, `include_withdrawn` or `include_pilot`
-they are kept and flagged (`participant_status`, `practice`, `participant_state`, `pilot`).
-Abandoned games (the player left mid-game) are exported with `outcome = abandoned` and an
-empty `success`. Agent rows are the study's agents' games on the humans' games and on the
-study split's evaluation list (`on_human_games` tells them apart).
+has are empty for the other). The games are `app.services.records.human_plays` (the query the
+statistics read), and every result column of games.csv (outcome, success, moves, final cell,
+residual distance, step ratio, time used) is read from the game's record
+(`model.records.Trajectory`), so the files and the statistics page cannot disagree.
+
+By default the files hold completed participants only (`app.services.population`), and
+practice games, withdrawn participants and pilot runs are left out; with `participants="all"`,
+`include_practice`, `include_withdrawn` or `include_pilot` they are kept and flagged
+(`participant_status`, `practice`, `participant_state`, `pilot`). Abandoned games (the player
+left mid-game) are exported with `outcome = abandoned` and an empty `success`. Agent rows are
+the study's agents' games on the humans' games and on the study split's evaluation list
+(`on_human_games` tells them apart).
 
 Text that a spreadsheet would run as a formula (a cell starting with = + - @, a tab or a
 carriage return) is written with a leading apostrophe, so it is shown, never evaluated.
@@ -33,12 +38,16 @@ from sqlalchemy.orm import Session
 from app import models as m
 from app.schemas import EVENT_KINDS
 from app.services import agent_games as ar
-from app.services import games
+from app.services import participants as pp
 from app.services import population as pop
+from app.services import records as rec
 from app.services import survey
+from app.services.records import trajectory
 from app.services.studies import LoadedStudy
-from model.env.grid import ACTION_NAMES, chebyshev
+from model.env.grid import ACTION_NAMES
 from model.io import staged_dir
+from model.records import UNFINISHED, Trajectory
+from model.rules import ABANDONED, SUCCESS, TIMEOUT
 
 FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
 FILES = ("moves.csv", "games.csv", "participants.csv", "events.csv", "questionnaire.csv", "data_dictionary.csv")
@@ -73,7 +82,8 @@ class Column:
 
 @dataclass
 class PlayRow:
-    """A play with what its rows need: the play, its participant (humans) and its agent (agents)."""
+    """A play with what its rows need: the play, its game record (`model.records.Trajectory`:
+    every result column reads it), its participant (humans) and its agent (agents)."""
 
     play: m.Play
     participant: m.Participant | None
@@ -82,34 +92,20 @@ class PlayRow:
     study_id: str
     status: str | None = None        # the participant's status (population.STATUSES)
     number: int | None = None        # scored games: 1..n in the order the participant played them
+    traj: Trajectory | None = None   # the play's game record (read from the play when not given)
 
+    def __post_init__(self) -> None:
+        if self.traj is None:
+            self.traj = trajectory(self.play)
 
-def _time_used(p: m.Play) -> float | None:
-    if p.actor_kind == m.AGENT:
-        ms = [mv.think_ms for mv in p.moves if mv.think_ms is not None]
-        return round(sum(ms) / 1000, 6) if ms else None
-    return games.time_used_s(p)
+    @property
+    def ended(self) -> bool:
+        return self.traj.outcome != UNFINISHED
 
 
 def _mean(xs) -> float | None:
     xs = [x for x in xs if x is not None]
     return sum(xs) / len(xs) if xs else None
-
-
-def _final(p: m.Play):
-    if p.final_row is not None:
-        return p.final_row, p.final_col
-    return (p.moves[-1].to_row, p.moves[-1].to_col) if p.moves else (p.game.start_row, p.game.start_col)
-
-
-def _residual(p: m.Play) -> int | None:
-    if p.outcome is None:
-        return None
-    return chebyshev(_final(p), (p.game.goal_row, p.game.goal_col))
-
-
-def _step_ratio(p: m.Play) -> float | None:
-    return p.game.difficulty / p.n_moves if p.outcome == "success" and p.n_moves else None
 
 
 def _participant_id(r: PlayRow) -> str | None:
@@ -156,28 +152,28 @@ GAME_COLUMNS = COMMON + [
     Column("status", "string", "both", "playing (started, not finished) or finished", lambda r: r.play.status),
     Column("outcome", "string", "both", "success, out_of_moves, timeout (the clock ran out while the participant "
            "was there) or abandoned (they left mid-game: closed or hid the page, went silent, or withdrew); empty "
-           "while playing", lambda r: r.play.outcome),
+           "while playing", lambda r: r.traj.outcome if r.ended else None),
     Column("success", "boolean", "both", "the game ended on the goal cell (empty for abandoned games: neither a "
-           "success nor a failure)",
-           lambda r: None if r.play.outcome in (None, "abandoned") else r.play.outcome == "success"),
-    Column("n_moves", "integer", "both", "moves made", lambda r: r.play.n_moves),
-    Column("final_row", "integer", "both", "row of the last cell (may lie off the area)", lambda r: _final(r.play)[0]),
-    Column("final_col", "integer", "both", "column of the last cell", lambda r: _final(r.play)[1]),
+           "success nor a failure)", lambda r: r.traj.result),
+    Column("n_moves", "integer", "both", "moves made", lambda r: r.traj.n_steps),
+    Column("final_row", "integer", "both", "row of the last cell (may lie off the area)",
+           lambda r: r.traj.final_cell[0]),
+    Column("final_col", "integer", "both", "column of the last cell", lambda r: r.traj.final_cell[1]),
     Column("residual_distance", "integer", "both", "Chebyshev distance from the last cell to the goal",
-           lambda r: _residual(r.play)),
-    Column("step_ratio", "number", "both", "successful games: difficulty / moves, in (0, 1] (1 = a shortest path; "
-           "the work's definition)",
-           lambda r: _step_ratio(r.play)),
+           lambda r: r.traj.residual_distance if r.ended else None),
+    Column("step_ratio", "number", "both", "successful walking games: difficulty / moves, in (0, 1] (1 = a "
+           "shortest path; the work's definition; empty for a jump, the Global baseline's one move)",
+           lambda r: r.traj.step_ratio),
     Column("started_at", "datetime", "both", "humans: when the clock started (UTC); agents: when stored",
            lambda r: r.play.started_at),
     Column("ended_at", "datetime", "both", "humans: when the game ended (UTC); agents: when stored",
            lambda r: r.play.ended_at),
     Column("time_used_s", "number", "both", "humans: seconds from start to end (at most the limit); agents: total "
-           "time to choose their moves", lambda r: _time_used(r.play)),
+           "time to choose their moves", lambda r: r.traj.time_used_s),
     Column("mean_reaction_ms", "number", "human", "mean time from a patch shown to the move (browser clock)",
-           lambda r: _mean(mv.reaction_ms for mv in r.play.moves)),
+           lambda r: _mean(s.reaction_ms for s in r.traj.steps)),
     Column("mean_think_ms", "number", "agent", "mean wall time the agent took to choose a move",
-           lambda r: _mean(mv.think_ms for mv in r.play.moves)),
+           lambda r: _mean(s.think_ms for s in r.traj.steps)),
     Column("on_human_games", "boolean", "both", "a game that a participant included in this export finished "
            "(agents' other games are from the evaluation list)", lambda r: r.on_human_games),
     Column("agent_spec", "string", "agent", "the agent spec (model/agents/registry.py)",
@@ -237,10 +233,6 @@ def _device(key: str):
     return lambda r: (r.p.device or {}).get(key)
 
 
-def _scored(p: m.Participant):
-    return [x for x in p.plays if not x.practice and x.status != m.RELEASED]
-
-
 PARTICIPANT_COLUMNS = [
     Column("study", "string", "human", "study id", lambda r: r.p.study_id),
     Column("participant", "string", "human", "the participant's id (= actor in moves.csv and games.csv)",
@@ -260,20 +252,20 @@ PARTICIPANT_COLUMNS = [
     Column("practice_games", "integer", "human", "practice games finished",
            lambda r: sum(1 for x in r.p.plays if x.practice and x.status == m.DONE)),
     Column("scored_games", "integer", "human", "scored games assigned (released slots not counted)",
-           lambda r: len(_scored(r.p))),
+           lambda r: len(pp.scored_slots(r.p))),
     Column("scored_finished", "integer", "human", "scored games finished",
-           lambda r: sum(1 for x in _scored(r.p) if x.status == m.DONE)),
+           lambda r: sum(1 for x in pp.scored_slots(r.p) if x.status == m.DONE)),
     Column("scored_successes", "integer", "human", "scored games that reached the goal",
-           lambda r: sum(1 for x in _scored(r.p) if x.outcome == "success")),
+           lambda r: sum(1 for x in pp.scored_slots(r.p) if x.outcome == SUCCESS)),
     Column("user_agent", "string", "human", "the browser's User-Agent at consent", lambda r: r.p.user_agent),
     Column("status", "string", "human", "completed, in_progress, returned (left before finishing: closed or hid "
            "the page and was unseen for the release time), timed_out (unseen for the release time, no such sign), "
            "withdrawn, pilot", lambda r: r.status),
     Column("pilot", "boolean", "human", "a researcher's pilot run (the study's pilot link)", lambda r: bool(r.p.pilot)),
     Column("scored_abandoned", "integer", "human", "scored games left mid-game (outcome abandoned)",
-           lambda r: sum(1 for x in _scored(r.p) if x.outcome == "abandoned")),
+           lambda r: sum(1 for x in pp.scored_slots(r.p) if x.outcome == ABANDONED)),
     Column("scored_timeouts", "integer", "human", "scored games whose clock ran out while the participant was there",
-           lambda r: sum(1 for x in _scored(r.p) if x.outcome == "timeout")),
+           lambda r: sum(1 for x in pp.scored_slots(r.p) if x.outcome == TIMEOUT)),
     Column("device_viewport_w", "number", "human", "browser window width in CSS px (the instructions page's "
            "latest device report)", _device("viewport_w")),
     Column("device_viewport_h", "number", "human", "browser window height in CSS px", _device("viewport_h")),
@@ -405,26 +397,28 @@ def participants(db: Session, study: LoadedStudy, opts: ExportOptions,
 
 
 def _numbers(p: m.Participant) -> dict[int, int]:
-    scored = sorted((x for x in p.plays if not x.practice and x.status != m.RELEASED), key=lambda x: x.ordinal)
-    return {x.id: i + 1 for i, x in enumerate(scored)}
+    return {x.id: i + 1 for i, x in enumerate(pp.scored_slots(p))}
 
 
 def play_rows(db: Session, study: LoadedStudy, opts: ExportOptions, now: datetime | None = None,
               people: list[pop.Member] | None = None) -> list[PlayRow]:
+    """The selected participants' games (in the order they joined, each in the order played: those
+    being played too), then the agents' games on them and on the evaluation list."""
     people = members(db, study, opts, now) if people is None else people
+    by_id = {x.participant.id: x for x in people}
+    numbers = {pid: _numbers(x.participant) for pid, x in by_id.items()}
+    q = rec.human_plays(study.id, people, practice=rec.WITH if opts.include_practice else rec.WITHOUT, in_play=True)
     rows: list[PlayRow] = []
-    for x in people:
-        p, numbers = x.participant, _numbers(x.participant)
-        for play in sorted(p.plays, key=lambda x: x.ordinal):
-            if play.status not in (m.STARTED, m.DONE) or (play.practice and not opts.include_practice):
-                continue
-            rows.append(PlayRow(play, p, None, not play.practice, study.id, x.status, numbers.get(play.id)))
-    human_keys = {r.play.game_key for r in rows if not r.play.practice and r.play.status == m.DONE}
+    for play in db.scalars(q.order_by(m.Play.participant_id, m.Play.ordinal, m.Play.id)):
+        x = by_id[play.participant_id]
+        rows.append(PlayRow(play, x.participant, None, not play.practice, study.id, x.status,
+                            numbers[play.participant_id].get(play.id)))
+    human_keys = {r.play.game_key for r in rows if not r.play.practice and r.ended}
     keys = human_keys | ({g.key for g in study.eval_list()} if study.definition.agents.eval_list else set())
     for name in ar.agent_names(db, study):
-        rec = db.get(m.AgentRecord, name)
+        agent = db.get(m.AgentRecord, name)
         for key, play in sorted(ar.stored_plays(db, name, keys).items()):
-            rows.append(PlayRow(play, None, rec, key in human_keys, study.id))
+            rows.append(PlayRow(play, None, agent, key in human_keys, study.id))
     return rows
 
 

@@ -240,11 +240,17 @@ def save_questionnaire(db: Session, p: m.Participant, answers: dict[str, str | N
     log(db, p, "questionnaire_done", now, detail={"answered": sum(v not in (None, "") for v in answers.values())})
 
 
+def scored_slots(p: m.Participant) -> list[m.Play]:
+    """The participant's scored games in the order given (assigned, being played or finished; a
+    game given back after a long absence is no longer theirs): "Game k of n" counts these."""
+    return sorted((x for x in p.plays if not x.practice and x.status != m.RELEASED), key=lambda x: x.ordinal)
+
+
 def after_play(db: Session, p: m.Participant, now: datetime) -> None:
     """Finish the participant once every scored game is played."""
     if p.state != m.PLAYING:
         return
-    scored = [x for x in p.plays if not x.practice and x.status != m.RELEASED]
+    scored = scored_slots(p)
     if scored and all(x.status == m.DONE for x in scored):
         p.state, p.finished_at = m.FINISHED, now
         log(db, p, "finished", now)

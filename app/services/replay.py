@@ -30,13 +30,14 @@ def steps_view(study_id: str, play_id: int, t: Trajectory) -> list[dict[str, Any
 
 
 def actor_view(study_id: str, play_id: int, t: Trajectory, **extra) -> dict[str, Any]:
+    """One side of the replay, read from its game record."""
     return {"actor": t.actor, "kind": t.actor_kind, "outcome": t.outcome, "success": t.success,
             "n_moves": t.n_steps, "final": list(t.final_cell), "residual_distance": t.residual_distance,
             "start_patch": patch_url(study_id, play_id, t.game.start),
             "steps": steps_view(study_id, play_id, t), **extra}
 
 
-def replay_view(study: LoadedStudy, play: m.Play, human: Trajectory, time_used_s: float | None,
+def replay_view(study: LoadedStudy, play: m.Play, human: Trajectory,
                 agent: Trajectory | None, agent_error: str | None, probe: dict | None, agents: list[str],
                 agent_name: str | None) -> dict[str, Any]:
     g, grid = human.game, study.grid
@@ -48,7 +49,7 @@ def replay_view(study: LoadedStudy, play: m.Play, human: Trajectory, time_used_s
                  "difficulty": g.difficulty, "max_moves": g.max_moves, "time_limit_s": g.time_limit_s,
                  "practice": play.practice},
         "area_image": area_url(study.id, play.id), "goal_patch": patch_url(study.id, play.id, g.goal),
-        "human": actor_view(study.id, play.id, human, participant=play.actor, time_used_s=time_used_s,
+        "human": actor_view(study.id, play.id, human, participant=play.actor, time_used_s=human.time_used_s,
                             participant_id=play.participant_id,
                             probe=probe),     # the agent's distribution at each of the human's states
         "agent": actor_view(study.id, play.id, agent) if agent is not None else None,

@@ -21,6 +21,7 @@ from app import models as m
 from app.services import games
 from app.services import participants as pp
 from app.services import population as pop
+from app.services import records as rec
 from app.services import survey
 from app.services.statistics import coverage
 from app.services.studies import LoadedStudy
@@ -54,7 +55,7 @@ def participant_line(db: Session, study: LoadedStudy, p: m.Participant, now: dat
     look it up)."""
     if last_page_event is None:
         last_page_event = pop.last_page_events(db, study.id, [p.id]).get(p.id)
-    scored = [x for x in p.plays if not x.practice and x.status != m.RELEASED]
+    scored = pp.scored_slots(p)
     active = p.state in pp.ACTIVE
     base = pop.base_status(study, p, now, last_page_event or None)
     return ParticipantLine(
@@ -79,10 +80,9 @@ def progress(db: Session, study: LoadedStudy, now: datetime) -> dict:
     statuses = Counter(x.status for x in lines)
     row = db.get(m.Study, study.id)
     pool = [g.key for d in study.scored_pool.values() for g in d]
-    finished = db.execute(
-        select(m.Play.game_key, m.Play.outcome).join(m.Participant, m.Play.participant_id == m.Participant.id)
-        .where(m.Play.study_id == study.id, m.Play.actor_kind == m.HUMAN, m.Play.practice.is_(False),
-               m.Play.status == m.DONE, m.Participant.state != m.WITHDRAWN, m.Participant.pilot.is_(False))).all()
+    # every finished scored game of who has not withdrawn, pilot runs left out (the live count)
+    finished = db.execute(rec.human_plays(study.id, pop.Selection("all"))
+                          .with_only_columns(m.Play.game_key, m.Play.outcome)).all()
     refusals = db.scalar(select(func.count()).select_from(m.Refusal).where(m.Refusal.study_id == study.id))
     kept = [x for x in lines if x.state != m.WITHDRAWN and not x.pilot]
     return {
@@ -194,14 +194,14 @@ def delete_preview(db: Session, p: m.Participant) -> dict[str, int]:
     return {"plays": len(p.plays), "moves": sum(len(x.moves) for x in p.plays), "events": n_events}
 
 
+EVERYONE = pop.Selection("all", include_withdrawn=True, include_pilot=True)
+
+
 def finished_human_plays(db: Session, study: LoadedStudy, difficulty: str = "", outcome: str = "",
                          participant: str = "", practice: bool = False) -> list[m.Play]:
-    """The humans' finished games of the study, filtered as the games page asks."""
-    q = (select(m.Play).join(m.Participant, m.Play.participant_id == m.Participant.id)
-         .where(m.Play.study_id == study.id, m.Play.actor_kind == m.HUMAN, m.Play.status == m.DONE)
-         .order_by(m.Play.id))
-    if not practice:
-        q = q.where(m.Play.practice.is_(False))
+    """The humans' finished games of the study (everyone's: the page flags withdrawn participants
+    and pilot runs), filtered as the games page asks."""
+    q = rec.human_plays(study.id, EVERYONE, practice=rec.WITH if practice else rec.WITHOUT).order_by(m.Play.id)
     if outcome:
         q = q.where(m.Play.outcome == outcome)
     if participant:

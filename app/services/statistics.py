@@ -6,7 +6,10 @@ What counts: the scored games finished by the participants of the selection
 (`app.services.population.Selection`: completed participants only by default; pilot runs and
 withdrawn participants left out), practice games left out, and abandoned games (the player
 left mid-game) left out of every rate unless asked for (then they count as failures); how many
-were left out, and why, is reported beside the numbers. Each human game is paired with the agent's game of the same key
+were left out, and why, is reported beside the numbers (practice games: those of the selected
+participants). The games are `app.services.records.human_plays` (the query the exports read
+too) as game records; "time used" (s / game) is `Trajectory.time_used_s`, averaged by
+`summarize` like every other number. Each human game is paired with the agent's game of the same key
 (an agent plays a game once; a game played by two participants pairs twice with it).
 
 - Success % with Wilson 95% intervals (`model.eval.metrics.wilson`, scipy's binomtest).
@@ -31,13 +34,12 @@ from pathlib import Path
 
 import numpy as np
 from scipy.stats import binomtest, bootstrap
-from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app import models as m
 from app.services import agent_games as ar
-from app.services import games
 from app.services import population as pop
+from app.services import records as rec
 from app.services.records import trajectory
 from app.services.studies import LoadedStudy
 from model.eval.metrics import summarize
@@ -53,7 +55,10 @@ class HumanGame:
     participant: str          # external id
     play_id: int
     traj: Trajectory
-    time_used_s: float | None
+
+    @property
+    def time_used_s(self) -> float | None:
+        return self.traj.time_used_s
 
 
 @dataclass
@@ -69,29 +74,24 @@ class StudyData:
     abandoned_games: int = 0                            # abandoned scored games of the selected participants
 
 
-time_used_s = games.time_used_s      # (the researcher pages call it from here)
+def counted(t: Trajectory, include_abandoned: bool = False) -> bool:
+    """Does a finished scored game count in the rates? An abandoned one only when asked for (as a
+    failure); every other counts."""
+    return t.result is not None or include_abandoned
 
 
 def load(db: Session, study: LoadedStudy, selection: pop.Selection | None = None, now: datetime | None = None,
          include_abandoned: bool = False) -> StudyData:
     sel = selection or pop.Selection()
     kept, left = pop.selected(db, study, sel, now or datetime.now(timezone.utc))
-    ids = [x.participant.id for x in kept]
-    plays = db.scalars(select(m.Play).where(
-        m.Play.study_id == study.id, m.Play.actor_kind == m.HUMAN, m.Play.practice.is_(False),
-        m.Play.status == m.DONE, m.Play.participant_id.in_(ids)).order_by(m.Play.id)).all()
-    abandoned = [p for p in plays if p.outcome == ABANDONED]
-    if not include_abandoned:
-        plays = [p for p in plays if p.outcome != ABANDONED]
-    humans = [HumanGame(p.actor, p.id, trajectory(p), time_used_s(p)) for p in plays]
+    plays = db.scalars(rec.human_plays(study.id, kept).order_by(m.Play.id)).all()
+    games = [HumanGame(p.actor, p.id, trajectory(p)) for p in plays]
+    abandoned = [h for h in games if h.traj.outcome == ABANDONED]
+    humans = [h for h in games if counted(h.traj, include_abandoned)]
     withdrawn = sum(x.base_status == pop.WITHDRAWN and not x.participant.pilot for x in left)
-    practice = db.scalar(select(func.count()).select_from(m.Play).where(
-        m.Play.study_id == study.id, m.Play.actor_kind == m.HUMAN, m.Play.practice.is_(True),
-        m.Play.status == m.DONE))
+    practice = rec.count(db, rec.human_plays(study.id, kept, practice=rec.ONLY))
     unfinished = [x for x in left if not x.participant.pilot and x.base_status != pop.WITHDRAWN]
-    unfinished_games = db.scalar(select(func.count()).select_from(m.Play).where(
-        m.Play.participant_id.in_([x.participant.id for x in unfinished]), m.Play.practice.is_(False),
-        m.Play.status == m.DONE)) if unfinished else 0
+    unfinished_games = rec.count(db, rec.human_plays(study.id, unfinished)) if unfinished else 0
     eval_keys = [g.key for g in study.eval_list()]
     keys = set(eval_keys) | {h.traj.game.key for h in humans}
     names = ar.agent_names(db, study)
@@ -149,25 +149,15 @@ def cluster_bootstrap(groups: list[str], values: list[float], n_resamples: int, 
     return (lo, hi) if np.isfinite(lo) and np.isfinite(hi) else None
 
 
-def _agent_seconds(t: Trajectory) -> float | None:
-    ms = [s.think_ms for s in t.steps if s.think_ms is not None]
-    return sum(ms) / 1000 if ms else None
-
-
-def _mean(xs) -> float | None:
-    xs = [x for x in xs if x is not None]
-    return float(np.mean(xs)) if xs else None
-
-
 def report(data: StudyData, n_resamples: int = 2000, seed: int = 0, now: datetime | None = None) -> dict:
     """The comparison as a JSON-able dict (what the page, the Markdown and the figures show)."""
     st = data.study
     humans = data.humans
     groups = [h.participant for h in humans]
     h_ok = [float(h.traj.success) for h in humans]
+    h_sum = summarize([h.traj for h in humans])
     rows = [{"actor": HUMANS, "kind": "human", "participants": len(set(groups)),
-             "summary": summarize([h.traj for h in humans]).to_dict(),
-             "s_per_game": _mean(h.time_used_s for h in humans),
+             "summary": h_sum.to_dict(), "s_per_game": h_sum.time_used_s,
              "bootstrap_ci95": cluster_bootstrap(groups, h_ok, n_resamples, seed), "coverage": [len(humans), len(humans)]}]
     for name in data.agents:
         games = data.agent_games.get(name, {})
@@ -177,9 +167,10 @@ def report(data: StudyData, n_resamples: int = 2000, seed: int = 0, now: datetim
         a_ok = [float(a.success) for _, a in pairs]
         ph_ok = [float(h.traj.success) for h, _ in pairs]
         test = mcnemar([bool(x) for x in ph_ok], [bool(x) for x in a_ok])
+        a_sum = summarize(a_trajs)
         rows.append({
             "actor": name, "kind": "agent", "coverage": [len(pairs), len(humans)],
-            "summary": summarize(a_trajs).to_dict(), "s_per_game": _mean(_agent_seconds(a) for a in a_trajs),
+            "summary": a_sum.to_dict(), "s_per_game": a_sum.time_used_s,
             "bootstrap_ci95": cluster_bootstrap(pg, a_ok, n_resamples, seed),
             "vs_humans": {**test,
                           "humans_success_pct": 100 * float(np.mean(ph_ok)) if ph_ok else None,
@@ -190,8 +181,9 @@ def report(data: StudyData, n_resamples: int = 2000, seed: int = 0, now: datetim
     for name in data.agents:
         games = data.agent_games.get(name, {})
         trajs = [games[k] for k in data.eval_keys if k in games]
+        e_sum = summarize(trajs)
         eval_rows.append({"actor": name, "kind": "agent", "coverage": [len(trajs), len(data.eval_keys)],
-                          "summary": summarize(trajs).to_dict(), "s_per_game": _mean(_agent_seconds(t) for t in trajs)})
+                          "summary": e_sum.to_dict(), "s_per_game": e_sum.time_used_s})
     d = st.definition
     return {
         "study": {"id": st.id, "title": d.title, "dataset": st.dataset.name, "dataset_hash": st.dataset.hash,

@@ -1,13 +1,17 @@
 """The thesis's metrics, computed from game records (`model.records.Trajectory`) only.
 
+What one game says (success, moves, residual distance, step ratio, time used) is the record's
+own property (model/records.py), the same for a human and an agent; here those are aggregated:
+
 success %            share of games that end on the goal cell
 step ratio           successful games only: Chebyshev distance start -> goal / moves made, in (0, 1],
-                     1 = a shortest path (the work's definition; higher is better)
+                     1 = a shortest path (the work's definition; higher is better); a jump has none
 moves per distance   successful games only: moves made / Chebyshev distance (>= 1; the inverse view,
                      kept under its own name)
 steps                all games: moves made
 residual distance    failed games only: Chebyshev distance final cell -> goal
 ms per action        mean wall time an agent took to choose a move (humans: reaction time)
+time used            all games: seconds per game (humans: on the clock; agents: time to choose)
 success by difficulty, and a Wilson 95% interval for success (scipy's binomtest).
 
 docs/evaluation.md states the same definitions; tests/test_eval_metrics.py checks them on
@@ -45,23 +49,18 @@ def _step_time_ms(step) -> float | None:
 
 def is_jump(t: Trajectory) -> bool:
     """A Global-baseline game: one jump (action -1) instead of walking moves."""
-    return any(s.action < 0 for s in t.steps)
+    return t.jumped
 
 
 def step_ratio(t: Trajectory) -> float | None:
-    """Chebyshev distance start -> goal / moves made, on a successful walking game; else None.
-
-    A jump (the Global baseline) is not a path, so it has no step ratio (it would be d / 1)."""
-    if not t.success or is_jump(t) or not t.steps:
-        return None
-    return t.game.difficulty / t.n_steps
+    """Chebyshev distance start -> goal / moves made, on a successful walking game; else None
+    (`Trajectory.step_ratio`: a jump, the Global baseline, is not a path and has none)."""
+    return t.step_ratio
 
 
 def moves_per_distance(t: Trajectory) -> float | None:
     """Moves made / Chebyshev distance start -> goal, on a successful walking game; else None."""
-    if not t.success or is_jump(t) or not t.steps:
-        return None
-    return t.n_steps / t.game.difficulty
+    return t.moves_per_distance
 
 
 @dataclass
@@ -78,6 +77,7 @@ class Summary:
     ms_per_action: float | None
     by_difficulty: dict[int, dict] = field(default_factory=dict)   # d -> {games, successes, success_pct, success_ci95}
     moves_per_distance: float | None = None       # moves / distance over the same games (not the step ratio)
+    time_used_s: float | None = None              # seconds per game (`Trajectory.time_used_s`) over all games
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -109,12 +109,13 @@ def summarize(trajectories: list[Trajectory]) -> Summary:
         by_d[d] = {"games": nd, "successes": kd, "success_pct": pd, "success_ci95": cid}
     return Summary(
         games=n, successes=k, success_pct=pct, success_ci95=ci,
-        step_ratio=_mean(step_ratio(t) for t in trajectories),
+        step_ratio=_mean(t.step_ratio for t in trajectories),
         steps=_mean(t.n_steps for t in trajectories),
         residual_distance=_mean(t.residual_distance for t in trajectories if not t.success),
         ms_per_action=_mean(_step_time_ms(s) for t in trajectories for s in t.steps),
         by_difficulty=by_d,
-        moves_per_distance=_mean(moves_per_distance(t) for t in trajectories))
+        moves_per_distance=_mean(t.moves_per_distance for t in trajectories),
+        time_used_s=_mean(t.time_used_s for t in trajectories))
 
 
 def success_spread(per_seed: list[list[Trajectory]]) -> float | None:
