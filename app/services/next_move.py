@@ -93,12 +93,11 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
 
     number = of = None
     if not g.practice or (state.done and g.state == m.PLAYING):
-        plays = db.execute(_PLAYS.where(P.participant_id == g.participant_id)).all()
-        status = {x.id: changes.get("status", x.status) if x.id == g.id else x.status for x in plays}
-        scored = sorted((x for x in plays if not x.practice and status[x.id] != m.RELEASED), key=lambda x: x.ordinal)
+        plays = db.execute(_PLAYS.where(P.participant_id == g.participant_id)).all()   # (after the update)
+        scored = pp.scored_of(plays)
         if not g.practice:
             number, of = [x.id for x in scored].index(g.id) + 1, len(scored)
-        if state.done and g.state == m.PLAYING and scored and all(status[x.id] == m.DONE for x in scored):
+        if state.done and g.state == m.PLAYING and scored and all(x.status == m.DONE for x in scored):
             # (pp.after_play: the last scored game finishes the participant)
             db.execute(update(m.Participant.__table__).where(U.id == g.participant_id)
                        .values(state=m.FINISHED, finished_at=now))

@@ -243,7 +243,13 @@ def save_questionnaire(db: Session, p: m.Participant, answers: dict[str, str | N
 def scored_slots(p: m.Participant) -> list[m.Play]:
     """The participant's scored games in the order given (assigned, being played or finished; a
     game given back after a long absence is no longer theirs): "Game k of n" counts these."""
-    return sorted((x for x in p.plays if not x.practice and x.status != m.RELEASED), key=lambda x: x.ordinal)
+    return scored_of(p.plays)
+
+
+def scored_of(plays):
+    """`scored_slots` of a participant's plays as any rows with practice, status and ordinal
+    (ORM objects, or the Core rows of app/services/next_move.py)."""
+    return sorted((x for x in plays if not x.practice and x.status != m.RELEASED), key=lambda x: x.ordinal)
 
 
 def after_play(db: Session, p: m.Participant, now: datetime) -> None:

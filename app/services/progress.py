@@ -39,7 +39,7 @@ def current(db: Session, study: LoadedStudy, p: m.Participant, now: datetime) ->
 def scored_number(p: m.Participant, play: m.Play) -> tuple[int | None, int | None]:
     if play.practice:
         return None, None
-    scored = sorted((x for x in p.plays if not x.practice and x.status != m.RELEASED), key=lambda x: x.ordinal)
+    scored = pp.scored_slots(p)
     return scored.index(play) + 1, len(scored)
 
 
@@ -51,7 +51,7 @@ def game_view(db: Session, study: LoadedStudy, p: m.Participant, play: m.Play, n
 
 def session_view(db: Session, study: LoadedStudy, p: m.Participant, now: datetime) -> dict[str, Any]:
     play = current(db, study, p, now) if p.state in pp.ACTIVE else None
-    scored = [x for x in p.plays if not x.practice and x.status != m.RELEASED]
+    scored = pp.scored_slots(p)
     return {
         "state": p.state, "phase": PHASE[p.state],
         "practice_played": sum(1 for x in p.plays if x.practice and x.status == m.DONE),
