@@ -92,7 +92,7 @@ def main() -> int:
     pol = agent.policy
     cur, goal, pos = torch.rand(1, 3, 48, 48), torch.rand(1, 3, 48, 48), torch.tensor([[2, 2]])
     with torch.inference_mode():
-        goal_s1 = pol.goal_features(goal)
+        goal_s1 = pol.embed_goal(goal)
         code = encode(pos, pol.cfg.position) if pol.cfg.use_position else None
         step = agent.frozen or agent._eager     # what a move runs: the traced step on the CPU
         timed = {"goal": lambda: step(cur, goal_s1, pos, None, None, code),

@@ -1,5 +1,6 @@
 """Networks: shapes for 3/4 channels and other patch sizes, the position encoding's values, the
-policy's fast training step against its reference step, the pair network's input preparation."""
+policy's LSTM step written out against nn.LSTM's, its two-part embedding against the whole one, the
+pair network's input preparation."""
 
 import math
 
@@ -85,17 +86,34 @@ def test_position_encoding_original_table_mode():
 
 @pytest.mark.parametrize("use_lstm,residual,use_position", [(True, True, True), (False, True, True),
                                                              (True, False, False)])
-def test_fast_step_equals_reference_core(use_lstm, residual, use_position):
+def test_cell_lstm_equals_the_fused_reference_over_a_game(use_lstm, residual, use_position):
+    """One core, one LSTM: its step written out ("cell", what training and trained agents run)
+    gives the nn.LSTM module's ("fused", the reference) outputs, states and gradients over a game."""
     torch.manual_seed(0)
-    pol = AirLocPolicy(AgentConfig(use_lstm=use_lstm, residual=residual, use_position=use_position))
+    kw = dict(use_lstm=use_lstm, residual=residual, use_position=use_position)
+    fused, cell = AirLocPolicy(AgentConfig(lstm_step="fused", **kw)), AirLocPolicy(AgentConfig(lstm_step="cell", **kw))
+    cell.load_state_dict(fused.state_dict())
     B, T = 4, 5
     e, lg = torch.randn(B, T, 256), torch.randn(B, T, 8)
     pos = torch.randint(-2, 7, (B, T, 2))
-    ref, _, _ = pol.core(e, lg, pos)
-    state = None
+    sf = sc = None
+    loss_f = loss_c = 0.0
     for t in range(T):
-        out, _, state = pol.core_step(e[:, t], lg[:, t], pos[:, t], state)
-        assert torch.allclose(out, ref[:, t], atol=1e-5)
+        of, _, sf = fused.core(e[:, t], lg[:, t], pos[:, t], sf)
+        oc, _, sc = cell.core(e[:, t], lg[:, t], pos[:, t], sc)
+        assert torch.allclose(oc, of, atol=1e-5)
+        if use_lstm:
+            assert sc[0].shape == sf[0].shape == (1, B, 256)
+            assert all(torch.allclose(a, b, atol=1e-5) for a, b in zip(sc, sf))
+        else:
+            assert sc is None and sf is None
+        loss_f, loss_c = loss_f + of.logsumexp(-1).sum(), loss_c + oc.logsumexp(-1).sum()
+    loss_f.backward()
+    loss_c.backward()
+    grads = dict(fused.named_parameters())
+    for n, p in cell.named_parameters():
+        if p.grad is not None:
+            assert torch.allclose(p.grad, grads[n].grad, atol=1e-4), n
 
 
 def test_cell_lstm_step_equals_fused_step():
@@ -113,6 +131,27 @@ def test_cell_lstm_step_equals_fused_step():
             assert torch.allclose(lf, lc, atol=1e-5) and sc[0].shape == sf[0].shape == (1, 2, 256)
     with pytest.raises(ValueError, match="lstm_step"):
         AgentConfig(lstm_step="x")
+
+
+@pytest.mark.parametrize("seg", ["none", "gt"])
+def test_embed_goal_and_embed_current_are_embed_in_two_parts(seg):
+    """The public two-part embedding (the goal's features once per game, then each move's current
+    patch against them) gives `embed`'s values bit for bit; with `pairs`, every pair of a table."""
+    torch.manual_seed(2)
+    cfg = AgentConfig(embedder=EmbedderConfig(in_channels=4 if seg == "gt" else 3), seg=seg)
+    pol = AirLocPolicy(cfg).eval()
+    cur, goal = torch.rand(3, 3, 48, 48), torch.rand(3, 3, 48, 48)
+    cm, gm = ((torch.rand(3, 1, 48, 48) > 0.5).float() for _ in range(2)) if seg == "gt" else (None, None)
+    with torch.no_grad():
+        e, l = pol.embed(cur, goal, cm, gm)
+        feats = pol.embed_goal(goal, gm)
+        e2, l2 = pol.embed_current(cur, feats, cm)
+        assert torch.equal(e, e2) and torch.equal(l, l2)
+        i, j = torch.tensor([0, 0, 2, 1]), torch.tensor([1, 2, 0, 1])
+        ep, lp = pol.embed_current(cur, feats, cm, pairs=(i, j))
+        ref_e, ref_l = pol.embed(cur[i], goal[j], cm[i] if cm is not None else None, gm[j] if gm is not None else None)
+        assert torch.allclose(ep, ref_e, atol=1e-5) and torch.allclose(lp, ref_l, atol=1e-5)
+    assert set(pol.embedding_state()) == {k for k in pol.state_dict() if k.startswith("patch_emb.")}
 
 
 def test_pair_model_config_prepares_inputs():

@@ -3,7 +3,7 @@
 One move costs one pass of the policy at batch 1 (benchmarks/inference.py). Two things are
 computed once per game instead of at every move, with the same operations on the same values
 (so the probabilities are the same bit for bit, tested):
-- the goal branch's first stage (`AirLocPolicy.goal_features`): the pair embedder fuses its two
+- the goal branch's first stage (`AirLocPolicy.embed_goal`): the pair embedder fuses its two
   branches only after their first stage, so that stage of the goal patch is a constant of the game
   (computed at the first move after `reset`, like the LSTM memory it is per game);
 - the position code of each cell (`encode`), kept per cell.
@@ -75,7 +75,7 @@ class AirLocAgent(Agent):
         """The goal branch's first stage: once per game (the goal does not change within one)."""
         if self._goal_s1 is None:
             mask = self._tensor(obs.goal_mask) if self.needs_masks else None
-            self._goal_s1 = self.policy.goal_features(self._tensor(obs.goal), mask)
+            self._goal_s1 = self.policy.embed_goal(self._tensor(obs.goal), mask)
         return self._goal_s1
 
     def _position(self, position) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -182,7 +182,7 @@ class FrozenStep:
         with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")      # TorchScript's deprecation and tracer warnings
             cur, goal, masks, cell, state = example()
-            goal_s1 = policy.goal_features(goal, masks[1] if module.has_mask else None)
+            goal_s1 = policy.embed_goal(goal, masks[1] if module.has_mask else None)
             code = encode(cell, cfg.position) if cfg.use_position else None
             fn = torch.jit.freeze(torch.jit.trace(module, inputs(cur, goal_s1, cell, state, masks[0], code),
                                                   check_trace=False), optimize_numerics=False)
@@ -193,7 +193,7 @@ class FrozenStep:
                 if k == 0 or not module.has_state:
                     state = None               # a game's first move (and any move without an LSTM)
                 mask, gmask = (masks if module.has_mask else (None, None))
-                goal_s1 = policy.goal_features(goal, gmask)
+                goal_s1 = policy.embed_goal(goal, gmask)
                 code = encode(cell, cfg.position) if cfg.use_position else None
                 want, want_state, _ = policy.step_with_goal(cur, goal_s1, cell, state, mask, code)
                 got, got_state = frozen(cur, goal_s1, cell, state, mask, code)

@@ -113,6 +113,14 @@ class BatchedEnv:
         r, c = symmetry.to_source(r, c, self.flip, g.rows, g.cols)
         return torch.where(inside, r * g.cols + c, torch.full_like(r, g.n_cells))
 
+    def current_index(self) -> torch.Tensor:
+        """Bank index of each game's current cell (the fill patch's when it is off the area)."""
+        return self.cell_index(self.pos)
+
+    def goal_index(self) -> torch.Tensor:
+        """Bank index of each game's goal cell."""
+        return self.cell_index(self.goal)
+
     def _gather(self, bank: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
         # index_select on the rows of a flat view copies whole patches (advanced indexing on the
         # 5-D bank is an order of magnitude slower); each flip code's episodes are gathered and
@@ -133,15 +141,15 @@ class BatchedEnv:
 
     @_one_thread
     def patches(self) -> torch.Tensor:
-        return self._gather(self.bank, self.cell_index(self.pos))
+        return self._gather(self.bank, self.current_index())
 
     @_one_thread
     def goal_patches(self) -> torch.Tensor:
-        return self._gather(self.bank, self.cell_index(self.goal))
+        return self._gather(self.bank, self.goal_index())
 
     @_one_thread
     def mask_patches(self) -> tuple[torch.Tensor, torch.Tensor]:
         if self.mask_bank is None:
             raise ValueError("this environment was built without building masks")
-        return (self._gather(self.mask_bank, self.cell_index(self.pos)),
-                self._gather(self.mask_bank, self.cell_index(self.goal)))
+        return (self._gather(self.mask_bank, self.current_index()),
+                self._gather(self.mask_bank, self.goal_index()))

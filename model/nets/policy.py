@@ -31,9 +31,10 @@ class AgentConfig:
     use_rgb: bool = True            # False: RGB input replaced by zeros
     residual: bool = True           # add the embedder's own logits to the head output
     logits_in_input: bool = True    # feed the embedder's logits to the recurrent core too
-    # How one move runs the LSTM: "fused" = nn.LSTM (bit-identical to the original release);
-    # "cell" = the gates written out (core_step), ~4x faster for one game on a CPU and what
-    # the product's REINFORCE trains with. Same weights either way; outputs equal to rounding.
+    # How one move runs the LSTM (AirLocPolicy.core): "fused" = nn.LSTM (the reference,
+    # bit-identical to the original release); "cell" = the gates written out, ~4x faster for one
+    # game on a CPU and what the product's REINFORCE trains with. Same weights either way;
+    # outputs equal to rounding.
     lstm_step: str = "fused"
     freeze_embedder: bool = True
     seg: str = "none"               # "gt": ground-truth building mask as a 4th channel; "unet": predicted
@@ -87,69 +88,82 @@ class AirLocPolicy(nn.Module):
         return torch.cat([x, mask], 1) if self.cfg.seg != "none" else x
 
     def embed(self, cur, goal, cur_mask=None, goal_mask=None):
+        """(e [B, latent], l [B, n_out]): the pair embedding of current and goal patches (the
+        reference; `embed_goal` and `embed_current` compute the same in two parts)."""
         return self.patch_emb(self.prepare(cur, cur_mask), self.prepare(goal, goal_mask))
+
+    def embed_goal(self, goal, goal_mask=None) -> torch.Tensor:
+        """The goal patches' features: everything of the embedding that depends on the goal alone
+        (the goal branch's first stage; early fusion: the branches meet only after it). Constant
+        over a game, so computed once per game (the players in model/agents/airloc.py, the
+        training embeddings in model/train/cache.py); `embed_current` takes them."""
+        return self.patch_emb.goal_double_conv1(self.prepare(goal, goal_mask))
+
+
+    def embed_current(self, cur, goal_feats: torch.Tensor, cur_mask=None,
+                      pairs: tuple[torch.Tensor, torch.Tensor] | None = None):
+        """(e, l) of current patches against goals given by their `embed_goal` features, row b
+        against row b: the operations of `embed`, so the same values.
+
+        `pairs` = (i, j): of every pair (cur[i[k]], goal_feats[j[k]]) instead, each current
+        patch's own first stage computed once however many pairs it is in; the pairs are fused in
+        channels_last memory format (2-3x faster convolutions on a CPU for the many pairs of the
+        embedding cache, model/train/cache.py)."""
+        emb = self.patch_emb
+        s1 = emb.start_double_conv1(self.prepare(cur, cur_mask))
+        if pairs is None:
+            return emb.fuse(s1, goal_feats)
+        i, j = pairs
+        cl = torch.channels_last
+        return emb.fuse(s1[i].contiguous(memory_format=cl), goal_feats[j].contiguous(memory_format=cl))
+
+    def embedding_state(self) -> dict[str, torch.Tensor]:
+        """The weights the embedding depends on (the pair embedder's, and the U-Net's with
+        seg="unet"), by name in sorted order: what cached embeddings are keyed by."""
+        sd = self.state_dict()
+        return {k: sd[k] for k in sorted(sd) if k.startswith(("patch_emb.", "seg_net."))}
 
     # -- one move ------------------------------------------------------------------------------
     def core(self, e: torch.Tensor, l: torch.Tensor, position: torch.Tensor, state=None,
              position_code: torch.Tensor | None = None):
-        """From the embedding (e, l) at `position` to (move logits, head output, new state).
+        """One move of a batch of games: from the embedding (e [B, latent], l [B, n_out]) at
+        `position` ([B, 2] cells) to (move logits, head output, new state). `state` is the LSTM's
+        (h, c), each [1, B, hidden] as nn.LSTM keeps them, or None at the start of a game;
+        `position_code`: encode(position) computed beforehand (players keep it per cell), None
+        computes it here. Training (model/train/reinforce.py) and play run this same method.
 
-        Takes [B, ...] for one step or [B, T, ...] for whole sequences (training).
-        `position_code`: encode(position) computed beforehand (inference caches it per cell);
-        None computes it here."""
-        seq = e.dim() == 3
-        if not seq and self.cfg.lstm_step == "cell":
-            cell_state = None if state is None else (state[0][0], state[1][0])
-            logits, head, cell_state = self.core_step(e, l, position, cell_state, position_code)
-            state = None if cell_state is None else (cell_state[0][None], cell_state[1][None])
-            return logits, head, state
-        if not seq:
-            e, l, position = e[:, None], l[:, None], position[:, None]
-        B, T = e.shape[:2]
-        x = e
-        if self.cfg.use_position:
-            pe = position_code if position_code is not None else encode(position.reshape(B * T, 2), self.cfg.position)
-            x = x + pe.view(B, T, -1)
-        if self.cfg.logits_in_input:
-            x = torch.cat([x, l], -1)
-        if self.cfg.use_lstm:
-            h, state = self.rnn(x, state)
-        else:
-            h = self.ff(x)
-        head = self.fc(h)
-        logits = head + l if self.cfg.residual else head
-        if not seq:
-            logits, head = logits[:, 0], head[:, 0]
-        return logits, head, state
-
-    def core_step(self, e: torch.Tensor, l: torch.Tensor, position: torch.Tensor, state=None,
-                  position_code: torch.Tensor | None = None):
-        """One move of a batch, as `core` on [B, ...] inputs, with the LSTM cell written out.
-
-        The training rollouts' fast path: a fused single-layer LSTM is slow to backpropagate
-        one step at a time on a CPU. Same weights and gates as `core` (equal to float rounding);
-        `state` is (h, c), each [B, hidden], or None at the start of a game; `position_code`
-        as in `core`."""
+        One LSTM, its step run one of two ways (`AgentConfig.lstm_step`, the same weights):
+        "fused" calls the nn.LSTM module, the reference (bit-identical to the original release,
+        which converted checkpoints replay); "cell" is its gates written out (`_lstm_cell`), what
+        trained agents use: a fused single-layer LSTM is slow to backpropagate one step at a time
+        on a CPU, and ~4x slower for one game. Equal to float rounding (tests/test_nets.py)."""
         x = e
         if self.cfg.use_position:
             x = x + (position_code if position_code is not None else encode(position, self.cfg.position))
         if self.cfg.logits_in_input:
             x = torch.cat([x, l], -1)
-        if self.cfg.use_lstm:
-            r = self.rnn
-            if state is None:
-                z = x.new_zeros(len(x), self.cfg.hidden)
-                state = (z, z)
-            h, c = state
-            gates = F.linear(x, r.weight_ih_l0, r.bias_ih_l0) + F.linear(h, r.weight_hh_l0, r.bias_hh_l0)
-            i, f, g, o = gates.chunk(4, 1)   # PyTorch's gate order
-            c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-            h = torch.sigmoid(o) * torch.tanh(c)
-            state = (h, c)
-        else:
+        if not self.cfg.use_lstm:
             h = self.ff(x)
+        elif self.cfg.lstm_step == "fused":
+            h, state = self.rnn(x[:, None], state)
+            h = h[:, 0]
+        else:
+            h, state = self._lstm_cell(x, state)
         head = self.fc(h)
         return (head + l if self.cfg.residual else head), head, state
+
+    def _lstm_cell(self, x: torch.Tensor, state):
+        """nn.LSTM's step for one layer, written out with its weights and gate order."""
+        r = self.rnn
+        if state is None:
+            h = c = x.new_zeros(len(x), self.cfg.hidden)
+        else:
+            h, c = state[0][0], state[1][0]
+        gates = F.linear(x, r.weight_ih_l0, r.bias_ih_l0) + F.linear(h, r.weight_hh_l0, r.bias_hh_l0)
+        i, f, g, o = gates.chunk(4, 1)   # PyTorch's gate order
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+        return h, (h[None], c[None])
 
     def step(self, cur, goal, position, state=None, cur_mask=None, goal_mask=None):
         e, l = self.embed(cur, goal, cur_mask, goal_mask)
@@ -157,15 +171,9 @@ class AirLocPolicy(nn.Module):
         return logits, state, {"embedder_logits": l, "head": head}
 
     # -- one game, move by move (inference) --------------------------------------------------------
-    def goal_features(self, goal, goal_mask=None) -> torch.Tensor:
-        """Everything of the embedder that depends on the goal patch alone: the goal branch's
-        first stage (early fusion: the branches meet only after it). Constant over a game, so
-        a player computes it once per game (model/agents/airloc.py)."""
-        return self.patch_emb.goal_double_conv1(self.prepare(goal, goal_mask))
-
     def step_with_goal(self, cur, goal_s1: torch.Tensor, position, state=None, cur_mask=None,
                        position_code: torch.Tensor | None = None):
-        """`step` with the goal's features from `goal_features` (and, optionally, the position's
+        """`step` with the goal's features from `embed_goal` (and, optionally, the position's
         code): the same operations on the same values, so the same outputs bit for bit (tested).
 
         The embedder's layers are called as the functions their modules call (`_units`), with the

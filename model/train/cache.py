@@ -4,7 +4,9 @@ A frozen embedder sees only a finite set of inputs in training: a (current, goal
 of one area under one flip, where the current cell is any grid cell or off the area (the fill
 patch) and the goal is any grid cell. So its (hidden, logits) are computed once for every such
 pair of every area and flip, and a rollout step becomes a table lookup by BatchedEnv's bank
-indices. Early fusion keeps this cheap: stage 1 runs once per patch, only stage 2 per pair.
+indices (`current_index`, `goal_index`). Early fusion keeps this cheap: the first stage runs once
+per patch (`AirLocPolicy.embed_goal`, and `embed_current` with `pairs`), only the fusion per pair.
+The cache uses the policy and the environment through those public methods only.
 
 For 153 areas x 4 flips x 26 x 25 pairs that is ~400k pairs (~420 MB in float32), built in
 about a minute on two cores; REINFORCE then runs only the LSTM and the head.
@@ -64,19 +66,16 @@ def build_cache(policy: AirLocPolicy, bank: torch.Tensor, mask_bank: torch.Tenso
     dev = next(policy.parameters()).device
     N, n1 = bank.shape[:2]
     n = n1 - 1
-    emb = policy.patch_emb
     cur_i = torch.arange(n1, device=dev).repeat_interleave(n)   # pair k = (cur_i[k], goal_i[k]), row-major in (cur, goal)
     goal_i = torch.arange(n, device=dev).repeat(n1)
-    hidden = torch.empty(N, flips, n1, n, emb.cfg.latent)
-    logits = torch.empty(N, flips, n1, n, emb.cfg.n_out)
+    hidden = torch.empty(N, flips, n1, n, policy.cfg.embedder.latent)
+    logits = torch.empty(N, flips, n1, n, policy.cfg.embedder.n_out)
     for a in tqdm(range(N), desc="cache embeddings", disable=not progress, unit="area"):
         for f in range(flips):
             raw = flip_patches(bank[a].to(dev), f)
             m = flip_patches(mask_bank[a].to(dev), f) if mask_bank is not None else None
-            x = policy.prepare(raw, m)
-            s1c, s1g = emb.stage1(x, x[:n])
-            cl = torch.channels_last   # 2-3x faster convolutions on a CPU; same values to rounding
-            h, lg = emb.fuse(s1c[cur_i].contiguous(memory_format=cl), s1g[goal_i].contiguous(memory_format=cl))
+            goal = policy.embed_goal(raw[:n], m[:n] if m is not None else None)   # the goal is a grid cell
+            h, lg = policy.embed_current(raw, goal, m, pairs=(cur_i, goal_i))
             hidden[a, f].copy_(h.view(n1, n, -1))
             logits[a, f].copy_(lg.view(n1, n, -1))
     policy.train(was_training)
@@ -93,8 +92,7 @@ def cache_key(policy: AirLocPolicy, bank: torch.Tensor, mask_bank: torch.Tensor 
     if dev.type != "cpu":   # other kernels round otherwise: a GPU-built cache is not a CPU run's
         h.update(dev.type.encode())
     tensors = [bank] + ([mask_bank] if mask_bank is not None else [])
-    sd = policy.state_dict()
-    tensors += [sd[k] for k in sorted(sd) if k.startswith(("patch_emb.", "seg_net."))]
+    tensors += list(policy.embedding_state().values())
     for t in tensors:
         h.update(str(tuple(t.shape)).encode())
         h.update(t.detach().cpu().contiguous().numpy().tobytes())
@@ -145,10 +143,10 @@ class CachedEmbedder:
         self.cache = cache
 
     def reset(self, env: BatchedEnv) -> None:
-        self.goal_index = env.cell_index(env.goal)
+        self.goal_index = env.goal_index()
 
     def __call__(self, env: BatchedEnv):
-        return self.cache.lookup(env.area, env.flip, env.cell_index(env.pos), self.goal_index)
+        return self.cache.lookup(env.area, env.flip, env.current_index(), self.goal_index)
 
 
 class LiveEmbedder:
@@ -163,9 +161,8 @@ class LiveEmbedder:
 
     def reset(self, env: BatchedEnv) -> None:
         _, gm = self._masks(env)
-        self.s1_goal = self.policy.patch_emb.goal_double_conv1(self.policy.prepare(env.goal_patches(), gm))
+        self.goal = self.policy.embed_goal(env.goal_patches(), gm)
 
     def __call__(self, env: BatchedEnv):
         cm, _ = self._masks(env)
-        s1_cur = self.policy.patch_emb.start_double_conv1(self.policy.prepare(env.patches(), cm))
-        return self.policy.patch_emb.fuse(s1_cur, self.s1_goal)
+        return self.policy.embed_current(env.patches(), self.goal, cm)

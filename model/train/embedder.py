@@ -10,7 +10,6 @@ relative-offset classifier (model/train/global_offsets.py) with other classes an
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -18,16 +17,14 @@ from typing import Literal
 
 import torch
 import torch.nn.functional as F
-from tqdm import tqdm
 
-from model import checkpoint
 from model.data.dataset import PreparedDataset
 from model.device import resolve as resolve_device
 from model.rules import ACTIONS
 from model.nets.embedder import EmbedderConfig, EmbedderModelConfig, PairEmbedder, load_pair_network
 from model.paths import resolve_dataset
 from model.train.data import PairSampler, SplitData, channel_stats, grid_pairs, load_split
-from model.train.runs import Run, StopFlag, command_line, default_run_dir, step_lr
+from model.train.runs import Bookkeeper, Run, command_line, run_folder, step_lr
 
 
 @dataclass
@@ -106,7 +103,7 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
     `meta_extra`: more entries for the checkpoints' meta (the preset).
     `validate` gets the network on its device and the validation split on the CPU."""
     torch.set_num_threads(args.threads)
-    dev = resolve_device(getattr(args, "device", "cpu"))
+    dev = resolve_device(args.device)
     ds = PreparedDataset.open(resolve_dataset(args.dataset))
     train = load_split(ds, "train", with_masks=args.seg == "gt")
     val = load_split(ds, "val", with_masks=args.seg == "gt")
@@ -116,8 +113,7 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
                                                  n_out=len(offsets)),
                               norm_mean=mean, norm_std=std, seg=args.seg,
                               grid_rows=g.rows, grid_cols=g.cols, grid_gap=g.gap, jumps=jumps)
-    run_dir = Path(args.run) if args.run else default_run_dir(kind, ds.name, "seg" if args.seg == "gt" else "")
-    run, state = Run.start(run_dir, args, resume=resume, overwrite=overwrite)
+    run, state = Run.start(run_folder(kind, args, ds.name), args, resume=resume, overwrite=overwrite)
 
     torch.manual_seed(args.seed)
     net = PairEmbedder(cfg.net)
@@ -131,37 +127,18 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     gen = torch.Generator().manual_seed(args.seed)
     sampler = PairSampler(train, offsets, weights, aligned=args.offsets == "grid", flips=args.flips)
-    it, best, wall = 0, -1.0, 0.0
-    if state is not None:
-        net.load_state_dict(state["net"])
-        opt.load_state_dict(state["opt"])
-        gen.set_state(state["rng"])
-        it, best, wall = state["iter"], state["best"], state["wall_s"]
-        run.truncate_log(it)
-
     meta = {"dataset": ds.name, "dataset_hash": ds.hash, "split": "train", "command": command_line(),
             "train_args": asdict(args), "run": str(run.path), **(meta_extra or {})}
+    book = Bookkeeper(run, kind, cfg, net, opt, gen, meta)
+    book.resume(state)
 
-    def save(name: str, extra: dict) -> Path:
-        return checkpoint.save(run.path / name, kind, cfg, net.state_dict(), {**meta, **extra})
-
-    def save_state():
-        run.save_state({"net": net.state_dict(), "opt": opt.state_dict(), "rng": gen.get_state(),
-                        "iter": it, "best": best, "wall_s": wall})
-
-    if it == 0:   # the untrained start, for the curve
+    if book.it == 0:   # the untrained start, for the curve
         run.log({"iter": 0, **validate(net.eval(), cfg, val), "wall_s": 0.0})
         net.train()
-    bar = tqdm(total=args.iters, initial=it, desc=f"train {kind}", disable=not progress, unit="it")
-    t0 = time.perf_counter() - wall
-    with StopFlag() as stop:
-        while it < args.iters:
-            if stop.requested:
-                wall = time.perf_counter() - t0
-                save_state()
-                bar.close()
-                run.interrupted(it)
-            step_lr(opt, args.lr, args.lr_drop, args.iters, it)
+    with book.loop(args.iters, f"train {kind}", progress):
+        while book.it < args.iters:
+            book.stop_if_requested()
+            step_lr(opt, args.lr, args.lr_drop, args.iters, book.it)
             cur, goal, label, cm, gm = sampler.sample(args.batch, gen)   # on the CPU, from the one generator
             label = label.to(dev)
             cl = torch.channels_last   # 2x faster convolutions on a CPU
@@ -171,26 +148,17 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
             opt.zero_grad()
             loss.backward()
             opt.step()
-            it += 1
-            bar.update(1)
-            if it % args.val_every == 0 or it == args.iters:
+            book.step()
+            if book.due(args.val_every):
                 net.eval()
                 v = validate(net, cfg, val)
                 net.train()
-                wall = time.perf_counter() - t0
-                rec = {"iter": it, "loss": loss.item(), "train_acc": float((logits.detach().argmax(1) == label).float().mean()),
-                       **v, "wall_s": round(wall, 1)}
-                run.log(rec)
-                bar.set_postfix(loss=f"{rec['loss']:.3f}", val=f"{v['val_acc']:.3f}")
-                if v["val_acc"] > best:
-                    best = v["val_acc"]
-                    save("best.pt", {"iter": it, **v, "wall_s": round(wall, 1)})
-            if it % args.save_every == 0 or it == args.iters:
-                wall = time.perf_counter() - t0
-                save_state()
-    bar.close()
-    save("final.pt", {"iter": it, "wall_s": round(wall, 1)})
-    return run.publish_best(kind, args.out)
+                train = {"loss": loss.item(), "train_acc": float((logits.detach().argmax(1) == label).float().mean())}
+                book.validated(train, v, score=v["val_acc"])
+                book.bar.set_postfix(loss=f"{train['loss']:.3f}", val=f"{v['val_acc']:.3f}")
+            if book.due(args.save_every):
+                book.save_state()
+    return book.finish(args.out)
 
 
 def train(args: EmbedderArgs, resume: bool = False, overwrite: bool = False, progress: bool = True) -> Path:

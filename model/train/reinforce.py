@@ -27,14 +27,12 @@ GPU; the games and the sampled moves are still drawn from the CPU generator (mod
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
 import torch
 import torch.nn.functional as F
-from tqdm import tqdm
 
 from model import checkpoint
 from model.data.dataset import PreparedDataset
@@ -49,7 +47,7 @@ from model.rules import Grid
 from model.train.cache import CachedEmbedder, LiveEmbedder, cached_embeddings
 from model.train import presets
 from model.train.data import load_split
-from model.train.runs import Run, StopFlag, command_line, default_run_dir, step_lr
+from model.train.runs import Bookkeeper, Run, command_line, run_folder, step_lr
 
 
 @dataclass
@@ -204,7 +202,7 @@ def rollout(policy: AirLocPolicy, env: BatchedEnv, embed, gen: torch.Generator |
         if env.done.all():
             break
         e, l = embed(env)
-        logits, _, state = policy.core_step(e, l, env.pos, state)
+        logits, _, state = policy.core(e, l, env.pos, state)
         logp_all = F.log_softmax(logits, -1)
         if greedy:
             a = logits.argmax(-1)
@@ -296,8 +294,7 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
     grid = ds.grid
     cfg, emb_sd, unet_sd, emeta = agent_config(args, grid)
     masks = cfg.seg == "gt"
-    run, state = Run.start(Path(args.run) if args.run else default_run_dir("agent", ds.name, args.name),
-                           args, resume=resume, overwrite=overwrite)
+    run, state = Run.start(run_folder("agent", args, ds.name), args, resume=resume, overwrite=overwrite)
 
     # The policy: pretrained embedder (and U-Net), fresh recurrent core and head.
     torch.manual_seed(args.seed)
@@ -341,51 +338,33 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
     games = GameSampler(grid, len(train_data.indices), args.difficulty)
     vgames = val_games(ds, val_data.indices, args.max_moves)
 
-    it, best, wall = 0, -1.0, 0.0
-    # the training numbers averaged since the last validation point (saved too: a run stopped
-    # between two validation points logs the same averages when resumed)
-    stats = {"loss": 0.0, "success": 0.0, "return": 0.0, "entropy": 0.0, "n": 0}
-    if state is not None:
-        policy.load_state_dict(state["policy"])
-        opt.load_state_dict(state["opt"])
-        gen.set_state(state["rng"])
-        it, best, wall = state["iter"], state["best"], state["wall_s"]
-        stats = {**stats, **state.get("stats", {})}   # a state saved before they were: from the point it stopped
-        run.truncate_log(it)
-
     meta = {"name": args.name, "dataset": ds.name, "dataset_hash": ds.hash, "split": "train",
             "command": command_line(), "train_args": asdict(args), "run": str(run.path),
             "preset": presets.record(args),
             "embedder": {k: emeta.get(k) for k in ("path", "dataset_hash", "command", "iter", "val_acc")}}
     if emeta.get("dataset_hash") != ds.hash:
         print(f"note: the embedder was trained on another dataset ({emeta.get('dataset')})")
-
-    def save(name: str, extra: dict) -> Path:
-        return checkpoint.save(run.path / name, "agent", cfg, policy.state_dict(), {**meta, **extra})
-
-    def save_state():
-        run.save_state({"policy": policy.state_dict(), "opt": opt.state_dict(), "rng": gen.get_state(),
-                        "iter": it, "best": best, "wall_s": wall, "stats": dict(stats)})
+    # the training numbers averaged since the last validation point (saved too: a run stopped
+    # between two validation points logs the same averages when resumed)
+    stats = {"loss": 0.0, "success": 0.0, "return": 0.0, "entropy": 0.0, "n": 0}
+    book = Bookkeeper(run, "agent", cfg, policy, opt, gen, meta, model_key="policy",
+                      extra_state=lambda: {"stats": dict(stats)})
+    saved = book.resume(state)
+    stats = {**stats, **saved.get("stats", {})}   # a state saved before they were: from the point it stopped
 
     def train_mode():
         policy.train()
         if policy.seg_net is not None:
             policy.seg_net.eval()   # the U-Net is never trained here: keep its BatchNorm statistics
 
-    if it == 0:   # the untrained start, for the curve
+    if book.it == 0:   # the untrained start, for the curve
         policy.eval()
         run.log({"iter": 0, **evaluate(policy, val_env, val_embed, vgames, args.val_flips), "wall_s": 0.0})
-    bar = tqdm(total=args.iters, initial=it, desc="train agent", disable=not progress, unit="it")
-    t0 = time.perf_counter() - wall
-    train_mode()
-    with StopFlag() as stop:
-        while it < args.iters:
-            if stop.requested:
-                wall = time.perf_counter() - t0
-                save_state()
-                bar.close()
-                run.interrupted(it)
-            step_lr(opt, args.lr, args.lr_drop, args.iters, it)
+    with book.loop(args.iters, "train agent", progress):
+        train_mode()
+        while book.it < args.iters:
+            book.stop_if_requested()
+            step_lr(opt, args.lr, args.lr_drop, args.iters, book.it)
             area, start, goal, flip = games.sample(args.batch, gen)
             train_env.reset(area, start, goal, flip)
             ro = rollout(policy, train_env, train_embed, gen)
@@ -406,31 +385,22 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
             opt.zero_grad()
             loss.backward()
             opt.step()
-            it += 1
-            bar.update(1)
+            book.step()
             stats["loss"] += loss.item()
             stats["success"] += float(ro["success"].float().mean())
             stats["return"] += float(G[:, 0].mean())
             stats["entropy"] += float((ro["entropy"].detach() * valid).sum() / n_moves)
             stats["n"] += 1
-            if it % args.val_every == 0 or it == args.iters:
+            if book.due(args.val_every):
                 policy.eval()
                 v = evaluate(policy, val_env, val_embed, vgames, args.val_flips)
                 train_mode()
-                wall = time.perf_counter() - t0
                 n = max(stats.pop("n"), 1)
-                rec = {"iter": it, **{f"train_{k}": round(s / n, 4) for k, s in stats.items()}, **v,
-                       "wall_s": round(wall, 1)}
+                averages = {f"train_{k}": round(s / n, 4) for k, s in stats.items()}
                 stats = {k: 0.0 for k in stats} | {"n": 0}
-                run.log(rec)
-                bar.set_postfix(train=f"{rec['train_success']:.2f}", val=f"{v['val_success']:.3f}")
-                score = v.get("val_success_flips", v["val_success"])
-                if score > best:
-                    best = score
-                    save("best.pt", {"iter": it, **v, "wall_s": round(wall, 1)})
-            if it % args.save_every == 0 or it == args.iters:
-                wall = time.perf_counter() - t0
-                save_state()
-    bar.close()
-    save("final.pt", {"iter": it, "wall_s": round(wall, 1)})
-    return run.publish_best("agent", args.out)
+                # best.pt by success over the val games under val_flips flip codes (less noisy)
+                book.validated(averages, v, score=v.get("val_success_flips", v["val_success"]))
+                book.bar.set_postfix(train=f"{averages['train_success']:.2f}", val=f"{v['val_success']:.3f}")
+            if book.due(args.save_every):
+                book.save_state()
+    return book.finish(args.out)

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from model.train.cli import from_values, to_argv
-from model.train.runs import default_run_dir, settings_diff
+from model.train.runs import run_folder, settings_diff
 
 POLL_S = 0.5
 
@@ -67,17 +67,12 @@ def score_key(kind: str, record: dict) -> str | None:
 
 def base_run(kind: str, args) -> Path:
     """The run folder one run of `args` would use (its --run, or the trainer's default)."""
-    if getattr(args, "run", ""):
+    if args.run:
         return Path(args.run)
     from model.data.dataset import PreparedDataset
     from model.paths import resolve_dataset
 
-    name = PreparedDataset.open(resolve_dataset(args.dataset)).name
-    if kind == "agent":
-        return default_run_dir("agent", name, args.name)
-    if kind in ("embedder", "global"):
-        return default_run_dir(kind, name, "seg" if args.seg == "gt" else "")
-    return default_run_dir(kind, name)
+    return run_folder(kind, args, PreparedDataset.open(resolve_dataset(args.dataset)).name)
 
 
 def seed_path(path: str | Path, seed: int) -> Path:
@@ -275,12 +270,12 @@ def run_seeds(kind: str, cls, explicit: dict, seeds: list[int], jobs: int = 1, r
     folder, runs = plan(kind, cls, explicit, seeds, resume, overwrite)
     from model.device import resolve
 
-    resolve(getattr(runs[0].args, "device", "cpu"))   # a device that cannot be used: say so once, here
+    resolve(runs[0].args.device)   # a device that cannot be used: say so once, here
     todo = [sr for sr in runs if sr.mode != "finished"]
     for sr in runs:
         if sr.mode == "finished":
             _say(f"seed {sr.seed}: finished before ({sr.run}), skipped")
-    threads = getattr(runs[0].args, "threads", 1)
+    threads = runs[0].args.threads
     cores = os.cpu_count() or 1
     if min(jobs, len(todo)) * threads > cores:
         _say(f"note: {min(jobs, len(todo))} jobs x {threads} thread(s) on {cores} cores; they will share them")

@@ -9,22 +9,19 @@ on every grid patch of the validation split; the checkpoint with the best IoU is
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
 
 import torch
 import torch.nn.functional as F
-from tqdm import tqdm
 
-from model import checkpoint
 from model.data.dataset import PreparedDataset
 from model.device import resolve as resolve_device
 from model.nets.unet import SegModelConfig, UNet, UNetConfig
 from model.paths import resolve_dataset
 from model.train.data import channel_stats, crop, load_split
-from model.train.runs import Run, StopFlag, command_line, default_run_dir, step_lr
+from model.train.runs import Bookkeeper, Run, command_line, run_folder, step_lr
 
 
 @dataclass
@@ -96,43 +93,24 @@ def train(args: UNetArgs, resume: bool = False, overwrite: bool = False, progres
     mean, std = channel_stats(train_data.areas)
     cfg = SegModelConfig(net=UNetConfig(in_channels=3, base=args.base, n_classes=2), norm_mean=mean, norm_std=std,
                          building_class=ds.classes[ds.building_class])
-    run, state = Run.start(Path(args.run) if args.run else default_run_dir("unet", ds.name),
-                           args, resume=resume, overwrite=overwrite)
+    run, state = Run.start(run_folder("unet", args, ds.name), args, resume=resume, overwrite=overwrite)
 
     torch.manual_seed(args.seed)
     net = UNet(cfg.net).to(dev)   # initialised on the CPU: the same initial weights on every device
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     gen = torch.Generator().manual_seed(args.seed)
     val_rgb, val_mask = grid_patches(val_data, g)
-    it, best, wall = 0, -1.0, 0.0
-    if state is not None:
-        net.load_state_dict(state["net"])
-        opt.load_state_dict(state["opt"])
-        gen.set_state(state["rng"])
-        it, best, wall = state["iter"], state["best"], state["wall_s"]
-        run.truncate_log(it)
     meta = {"dataset": ds.name, "dataset_hash": ds.hash, "split": "train", "command": command_line(),
             "train_args": asdict(args), "run": str(run.path)}
-
-    def save(name: str, extra: dict) -> Path:
-        return checkpoint.save(run.path / name, "unet", cfg, net.state_dict(), {**meta, **extra})
-
-    def save_state():
-        run.save_state({"net": net.state_dict(), "opt": opt.state_dict(), "rng": gen.get_state(),
-                        "iter": it, "best": best, "wall_s": wall})
+    book = Bookkeeper(run, "unet", cfg, net, opt, gen, meta)
+    book.resume(state)
 
     N, A, P = len(train_data.areas), g.area_px, g.patch
-    bar = tqdm(total=args.iters, initial=it, desc="train unet", disable=not progress, unit="it")
-    t0 = time.perf_counter() - wall
-    net.train()
-    with StopFlag() as stop:
-        while it < args.iters:
-            if stop.requested:
-                wall = time.perf_counter() - t0
-                save_state()
-                bar.close()
-                run.interrupted(it)
-            step_lr(opt, args.lr, args.lr_drop, args.iters, it)
+    with book.loop(args.iters, "train unet", progress):
+        net.train()
+        while book.it < args.iters:
+            book.stop_if_requested()
+            step_lr(opt, args.lr, args.lr_drop, args.iters, book.it)
             which = torch.randint(N, (args.batch,), generator=gen)
             top = torch.randint(A - P + 1, (args.batch,), generator=gen)
             left = torch.randint(A - P + 1, (args.batch,), generator=gen)
@@ -143,22 +121,13 @@ def train(args: UNetArgs, resume: bool = False, overwrite: bool = False, progres
             opt.zero_grad()
             loss.backward()
             opt.step()
-            it += 1
-            bar.update(1)
-            if it % args.val_every == 0 or it == args.iters:
+            book.step()
+            if book.due(args.val_every):
                 net.eval()
                 v = seg_scores(net, cfg, val_rgb, val_mask)
                 net.train()
-                wall = time.perf_counter() - t0
-                rec = {"iter": it, "loss": loss.item(), **v, "wall_s": round(wall, 1)}
-                run.log(rec)
-                bar.set_postfix(loss=f"{rec['loss']:.3f}", iou=f"{v['val_iou']:.3f}")
-                if v["val_iou"] > best:
-                    best = v["val_iou"]
-                    save("best.pt", {"iter": it, **v, "wall_s": round(wall, 1)})
-            if it % args.save_every == 0 or it == args.iters:
-                wall = time.perf_counter() - t0
-                save_state()
-    bar.close()
-    save("final.pt", {"iter": it, "wall_s": round(wall, 1)})
-    return run.publish_best("unet", args.out)
+                book.validated({"loss": loss.item()}, v, score=v["val_iou"])
+                book.bar.set_postfix(loss=f"{loss.item():.3f}", iou=f"{v['val_iou']:.3f}")
+            if book.due(args.save_every):
+                book.save_state()
+    return book.finish(args.out)
