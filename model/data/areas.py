@@ -5,6 +5,13 @@ resized (bilinear, antialiased, on the float tensor) to `area_px + 2 * border` a
 cropped to `area_px`, so that no patch of the grid touches a resize border. Converting before
 resizing is what the original AiRLoc pipeline does; the float32 result is kept as it is so that
 networks trained elsewhere see bit-identical inputs.
+
+Two resizes (`RESIZES`, `airloc data import --resize`): `crop` (the default, above) and `direct`,
+the work's as its text describes it: the 500 px crop resized straight to 256 (border 0). With
+`direct` the outermost pixel rows and columns of the edge patches are resampled with a filter
+cut off at the image border (the taps outside dropped, the rest renormalised), so they are
+measurably sharper than the rows inside and tell an edge patch where the area ends
+(`model/data/border_leak.py`, docs/results/appendix-a.md).
 """
 
 from __future__ import annotations
@@ -30,6 +37,36 @@ class AreaParams:
     @property
     def resize_px(self) -> int:
         return self.area_px + 2 * self.border
+
+    @property
+    def resize(self) -> str:
+        """`direct` (border 0: straight to `area_px`, the work's) or `crop` (ours)."""
+        return "direct" if self.border == 0 else "crop"
+
+
+RESIZES = {
+    "crop": "resize to area_px + 2*border, then centre crop area_px (default: no patch touches a resize border)",
+    "direct": "resize straight to area_px, no crop (the work's 500 -> 256; same as --border 0)",
+}
+DEFAULT_BORDER = 2
+
+
+def border_for(resize: str, border: int | None = None) -> int:
+    """The border that gives `resize`: `direct` is border 0; `crop` takes `border` (default 2)."""
+    if resize not in RESIZES:
+        raise ValueError(f"unknown resize {resize!r}: one of {', '.join(RESIZES)}")
+    if resize == "direct":
+        if border not in (None, 0):
+            raise ValueError(f"resize 'direct' has no border to trim (border 0), not {border}")
+        return 0
+    return DEFAULT_BORDER if border is None else border
+
+
+def preprocessing_text(border: int) -> str:
+    """What the manifest records (the `crop` text is the one every earlier import wrote)."""
+    if border == 0:
+        return "float [0,1] -> bilinear antialiased resize straight to area_px (the work's direct resize, no crop)"
+    return "float [0,1] -> bilinear antialiased resize to area_px + 2*border -> centre crop area_px"
 
 
 def area_boxes(width: int, height: int, world_px: int) -> list[tuple[int, int, int, int]]:

@@ -11,9 +11,14 @@ from model.paths import datasets_dir, resolve_dataset
 
 
 def _import_options(a: argparse.Namespace):
+    from model.data.areas import border_for
     from model.data.prepare import ImportOptions
 
-    return ImportOptions(world=a.area_size, units=a.units, area_px=a.area_px, border=a.border,
+    try:
+        border = border_for(a.resize, a.border)
+    except ValueError as e:
+        raise ValueError(f"--resize {a.resize} --border {a.border}: {e}") from None
+    return ImportOptions(world=a.area_size, units=a.units, area_px=a.area_px, border=border,
                          max_nodata_per_patch=a.max_nodata, seed=a.seed,
                          fractions=tuple(a.fractions), single_split=a.split,
                          grid_rows=a.grid, grid_cols=a.grid, patch=a.patch, gap=a.gap)
@@ -35,6 +40,36 @@ def cmd_import(a: argparse.Namespace) -> int:
     out = Path(a.out) if a.out else datasets_dir() / name
     build_dataset(out, name, sources, info, _import_options(a), overwrite=a.overwrite, progress=not a.quiet)
     print_info(out)
+    return 0
+
+
+def _sources(kind: str, path: Path):
+    from model.data import importers
+
+    if kind == "dubai":
+        return importers.dubai(path)
+    if kind == "massachusetts":
+        return importers.massachusetts(path)
+    return importers.folder(path, None)
+
+
+def cmd_border_leak(a: argparse.Namespace) -> int:
+    import numpy as np
+
+    from model.data.border_leak import border_leak, markdown
+    from model.data.prepare import read_rgb
+    from model.rules import Grid
+
+    sources, _ = _sources(a.kind, Path(a.path))
+    sources = sorted((s for s in sources if s.image is not None), key=lambda s: s.rel)
+    if a.images:   # spread evenly over the sorted list
+        sources = [sources[i] for i in sorted({int(j) for j in np.linspace(0, len(sources) - 1, a.images)})]
+    images = [read_rgb(s.image) for s in sources]
+    res = border_leak(images, Grid(), world_px=int(a.area_size))
+    if a.json:
+        print(json.dumps({"images": [s.rel for s in sources], **{k: v.to_dict() for k, v in res.items()}}, indent=1))
+    else:
+        print(markdown(res, f"{len(images)} {a.kind} images ({a.path}), {int(a.area_size)} px squares"), end="")
     return 0
 
 
@@ -98,7 +133,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     imp.add_argument("--units", choices=["px", "m"], default="px",
                      help="units of --area-size: source pixels or metres (needs the resolution)")
     imp.add_argument("--area-px", type=int, default=256, help="prepared area side in px (default 256)")
-    imp.add_argument("--border", type=int, default=2, help="px trimmed on each side after resizing (default 2)")
+    imp.add_argument("--border", type=int, default=None, help="px trimmed on each side after resizing (default 2)")
+    imp.add_argument("--resize", choices=["crop", "direct"], default="crop",
+                     help="crop (default): resize to area-px + 2*border, then centre crop, so no patch touches a "
+                          "resize border; direct: the work's direct resize to area-px (500 -> 256, the same as "
+                          "--border 0), whose edge patches show the resize border (docs/results/appendix-a.md)")
     imp.add_argument("--max-nodata", type=float, default=0.5,
                      help="drop an area if any grid patch has more no-data than this fraction (default 0.5)")
     imp.add_argument("--seed", type=int, default=0, help="seed of the split and the game lists")
@@ -131,6 +170,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     syn.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     syn.add_argument("--quiet", action="store_true", help="no progress bar")
     syn.set_defaults(func=cmd_synth)
+
+    bl = dsub.add_parser("border-leak", help="probe: do edge patches show the resize border? (crop against direct)",
+                         description="For every side of every patch: does the sharpness of its outermost pixel line "
+                                     "against the next one tell whether it lies on the area's edge? AUC per resize "
+                                     "(model/data/border_leak.py, docs/results/appendix-a.md).")
+    bl.add_argument("kind", choices=["dubai", "massachusetts", "folder"], help="source layout")
+    bl.add_argument("path", help="folder holding the source imagery")
+    bl.add_argument("--images", type=int, help="use N source images spread over the sorted list (default: all)")
+    bl.add_argument("--area-size", type=float, default=500.0, help="search area side in source px (default 500)")
+    bl.add_argument("--json", action="store_true")
+    bl.set_defaults(func=cmd_border_leak)
 
     info = dsub.add_parser("info", help="counts per split and difficulty")
     info.add_argument("dataset", help="dataset folder or name under datasets/")

@@ -27,8 +27,8 @@ from PIL import Image, UnidentifiedImageError
 from tqdm import tqdm
 
 import model
-from model.data.areas import (ORIGINAL_RULE_WHITE_PX, AreaParams, area_boxes, pure_white_count, sha256_array,
-                              to_area, to_area_mask, worst_patch_nodata)
+from model.data.areas import (ORIGINAL_RULE_WHITE_PX, AreaParams, area_boxes, preprocessing_text, pure_white_count,
+                              sha256_array, to_area, to_area_mask, worst_patch_nodata)
 from model.data.dataset import FORMAT_VERSION, SPLITS
 from model.data.games import draw_games, games_to_csv
 from model.rules import Grid
@@ -79,7 +79,7 @@ class ImportOptions:
     world: float = 500.0          # area side, in source pixels or metres (see units)
     units: str = "px"             # "px" or "m" (needs the ground resolution)
     area_px: int = 256
-    border: int = 2
+    border: int = 2               # 0: the work's direct resize to area_px (`--resize direct`)
     max_nodata_per_patch: float = 0.5
     seed: int = 0
     fractions: tuple[float, float, float] = (0.70, 0.15, 0.15)
@@ -332,7 +332,7 @@ def _assemble(partial: Path, out: Path, name: str, sources: list[SourceImage], i
                    "metres_per_px": info.metres_per_px, **info.provenance},
         "options": asdict(opt),
         "grid": {"rows": grid.rows, "cols": grid.cols, "patch": grid.patch, "gap": grid.gap, "area_px": grid.area_px},
-        "preprocessing": "float [0,1] -> bilinear antialiased resize to area_px + 2*border -> centre crop area_px",
+        "preprocessing": preprocessing_text(opt.border),
         "classes": info.classes,
         "building_class": info.building_class,
         "has_masks": has_masks,

@@ -1,4 +1,5 @@
-"""`airloc eval` (agents on the fixed game lists, or the dense protocol) and `airloc inspect` (what the work's figures show)."""
+"""`airloc eval` (agents on the fixed game lists, or the dense protocol), `airloc results` (the results
+pages' tables from those outputs) and `airloc inspect` (what the work's figures show)."""
 
 from __future__ import annotations
 
@@ -152,6 +153,17 @@ def cmd_difficulty(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_results(a: argparse.Namespace) -> int:
+    from model.eval.results import update_pages
+
+    pages = [Path(x) for x in a.pages]
+    changed = update_pages(pages, check=a.check)
+    for p in pages:
+        state = ("differs from its evaluation outputs" if a.check else "regenerated") if p in changed else "up to date"
+        print(f"{p}: {state}")
+    return 1 if a.check and changed else 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("eval", help="run agents on a dataset's fixed game lists; tables, JSON, trajectories",
                        description="Run agents on the fixed evaluation games of a prepared dataset split. "
@@ -192,6 +204,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="print eval.json instead of the Markdown table")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("results", help="regenerate the tables of results pages from their eval folders",
+                       description="Rewrite every `<!-- airloc results: KIND DIR [agents=..] [T=..] "
+                                   "[reference=..] -->` block of the given Markdown pages from DIR's eval.json / dense.json "
+                                   "(model/eval/results.py). Run from the repository root.")
+    p.add_argument("pages", nargs="+", metavar="PAGE", help="Markdown pages, e.g. docs/results/ablations-val.md")
+    p.add_argument("--check", action="store_true", help="change nothing; exit 1 if a page differs from its outputs")
+    p.set_defaults(func=cmd_results)
 
     p = sub.add_parser("inspect", help="draw trajectories, first-step probabilities, success per difficulty")
     isub = p.add_subparsers(dest="inspect_cmd", required=True)

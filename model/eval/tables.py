@@ -181,3 +181,97 @@ def dense_markdown(rep: dict) -> str:
     if per_d:
         lines += ["", "## Dense success % per difficulty (Chebyshev distance)", ""] + difficulty_table(per_d)
     return "\n".join(lines) + "\n"
+
+
+# -- compact tables for the results pages (`airloc results`, model/eval/results.py) ---------------------
+
+def _pick(rows: list[dict], agents: list[str] | None, T: int | None) -> list[dict]:
+    """The rows of `agents` (in that order; all when None) at move budget T (all when None)."""
+    rows = [r for r in rows if T is None or r["T"] == T]
+    if agents is None:
+        return rows
+    known = {r["agent"] for r in rows}
+    missing = [a for a in agents if a not in known]
+    if missing:
+        raise ValueError(f"no results for {', '.join(missing)}" + (f" at T = {T}" if T is not None else "")
+                         + f" (there are: {', '.join(sorted(known)) or 'none'})")
+    rank = {a: i for i, a in enumerate(agents)}
+    return sorted((r for r in rows if r["agent"] in rank), key=lambda r: (r["T"], rank[r["agent"]]))
+
+
+def dense_summary_table(rep: dict, reference: str | None = None, agents: list[str] | None = None,
+                        T: int | None = None) -> list[str]:
+    """One row per agent: fixed list (success, Wilson CI, step ratio), dense games (success and step
+    ratio with cluster-bootstrap CIs over source images) and the paired difference agent − reference
+    (dense, with its interval; fixed, with McNemar's p where both play one outcome per game)."""
+    ref = reference or rep["config"].get("reference")
+    pairs = {(p["a"], p["b"], p["T"]): p for p in rep["pairs"]}
+    rows = []
+    for r in _pick(rep["results"], agents, T):
+        d, f = r["dense"], r["fixed"]
+        fs = f["summary"] if f else None
+        diff = [DASH] * 4
+        if r["agent"] == ref:
+            diff = ["reference", DASH, DASH, DASH]
+        else:
+            p = pairs.get((r["agent"], ref, r["T"])) or pairs.get((ref, r["agent"], r["T"]))
+            if p is not None:
+                p = _oriented(p, r["agent"])
+                pf = p["fixed"]
+                diff = [f"{p['dense']['difference_pct'] + 0.0:+.1f}", _ci_pct(p["dense"]["ci95_source_images"], True),
+                        f"{pf['difference_pct'] + 0.0:+.1f}" if pf else DASH,
+                        _p(pf.get("p_value")) if pf else DASH]
+        rows.append([r["agent"], _dense_play(r) if r["play"] != "deterministic" else "argmax", str(r["T"]),
+                     _f(fs["success_pct"] if fs else None, 1),
+                     _ci_pct(fs["success_ci95"]) if fs and r["play"] != "group" else DASH,
+                     _f(fs["step_ratio"] if fs else None, 2),
+                     _f(d["success_pct"], 1), _ci_pct(d["success_ci95_source_images"]), _f(d["step_ratio"], 2)] + diff)
+    return _table(["Agent", "Play", "T", "Fixed success %", "95% CI (Wilson)", "Fixed step ratio", "Dense success %",
+                   "95% CI (source images)", "Dense step ratio", f"Dense: agent − {ref} (pp)", "95% CI (source images)",
+                   f"Fixed: agent − {ref} (pp)", "McNemar p"], rows, ["l", "l"] + ["r"] * 11)
+
+
+def dense_difficulty_table(rep: dict, agents: list[str] | None = None, T: int | None = None) -> list[str]:
+    """Success % per difficulty on the fixed list and on the dense games, side by side."""
+    rows, ds = [], None
+    for r in _pick(rep["results"], agents, T):
+        by_d = r["dense"]["summary"]["by_difficulty"]
+        by_f = r["fixed"]["summary"]["by_difficulty"] if r["fixed"] else {}
+        ds = ds or sorted(int(k) for k in by_d)
+        rows.append([r["agent"], str(r["T"])]
+                    + [_f(by_f[str(k)]["success_pct"], 1) if str(k) in by_f else DASH for k in ds]
+                    + [_f(by_d[str(k)]["success_pct"], 1) if str(k) in by_d else DASH for k in ds])
+    ds = ds or [1, 2, 3, 4]
+    return _table(["Agent", "T"] + [f"fixed d = {k}" for k in ds] + [f"dense d = {k}" for k in ds], rows,
+                  ["l"] + ["r"] * (1 + 2 * len(ds)))
+
+
+def play_table(report: dict, agents: list[str] | None = None, T: int | None = None) -> list[str]:
+    """Argmax beside sampled play for each agent (an `airloc eval` report holding both modes)."""
+    by: dict[tuple[str, int], dict[str, dict]] = {}
+    order: list[tuple[str, int]] = []
+    for r in _pick(report["results"], agents, T):
+        key = (r["agent"], r["T"])
+        if key not in by:
+            by[key] = {}
+            order.append(key)
+        by[key][r["play"]] = r
+    if agents is None:
+        order.sort(key=lambda k: k[1])
+
+    def cells(r):
+        if r is None:
+            return [DASH] * 5
+        s = r["summary"]
+        ci = s["success_ci95"]
+        label = "" if r["play"] == "deterministic" else (
+            f" ± {r['success_sd_over_seeds']:.1f}" if r.get("success_sd_over_seeds") is not None else "")
+        return [_f(s["success_pct"], 1) + label, f"{ci[0]:.1f}–{ci[1]:.1f}" if ci else DASH, _f(s["step_ratio"], 2),
+                _f(s["steps"], 2), str(r["seeds"]) if r["play"] == "stochastic" else DASH]
+    rows = []
+    for name, t in order:
+        a, s = by[name, t].get("deterministic"), by[name, t].get("stochastic")
+        rows.append([name, str(t)] + cells(a)[:4] + [cells(s)[4]] + cells(s)[:4])
+    return _table(["Agent", "T", "Argmax success %", "95% CI", "Step ratio", "Steps", "Sampled seeds",
+                   "Sampled success % ± sd over seeds", "95% CI (pooled games)", "Step ratio", "Steps"],
+                  rows, ["l"] + ["r"] * 10)
