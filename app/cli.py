@@ -46,7 +46,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 130
     except Exception as e:      # a database that cannot be written or opened: one line, not a traceback
+        from app.schema import SchemaError
         from app.storage import storage_problem
+
+        if isinstance(e, SchemaError):      # a database newer than this code, or not airloc's
+            print(f"airloc: error: {e}", file=sys.stderr)
+            return 2
 
         problem = storage_problem(e) if type(e).__module__.startswith("sqlalchemy") else None
         if problem is None:

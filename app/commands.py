@@ -1,8 +1,9 @@
-"""`airloc serve` (the web study), `airloc worker` (plays the agents' queued games) and
+"""`airloc serve` (the web study), `airloc worker` (plays the agents' queued games),
 `airloc study ...`: check and list study definitions, open or close a study, export its data,
-report humans against agents, set the researcher's password. The commands that read a study's
-data take `--db` (default: the server's setting, AIRLOC_DATABASE_URL) and a study given by id
-(as stored there) or by its definition file.
+report humans against agents, set the researcher's password; and `airloc db upgrade|current`:
+the database's schema (app/schema.py). The commands that read a study's data take `--db`
+(default: the server's setting, AIRLOC_DATABASE_URL) and a study given by id (as stored there)
+or by its definition file.
 """
 
 from __future__ import annotations
@@ -184,19 +185,26 @@ def cmd_screenshot(a: argparse.Namespace) -> int:
 
 # -- researcher tools on a study's database ----------------------------------------------------------
 
-def _sessions(url: str | None):
-    """Sessions on an existing database (migrated to the current schema)."""
+def _existing_url(url: str | None) -> str:
+    """The database URL (default: the server's setting); a SQLite file must exist already."""
     from sqlalchemy.engine import make_url
 
-    from app.db import Database
-    from app.schema import init_schema
     from app.settings import Settings
 
     url = url or Settings().database_url
     u = make_url(url)
     if u.get_backend_name() == "sqlite" and u.database not in (None, "", ":memory:") and not Path(u.database).is_file():
         raise FileNotFoundError(f"no database at {u.database} (give the server's database with --db, or set "
-                                f"AIRLOC_DATABASE_URL)")
+                                f"AIRLOC_DATABASE_URL; `airloc serve` creates a new one)")
+    return url
+
+
+def _sessions(url: str | None):
+    """Sessions on an existing database (migrated to the current schema)."""
+    from app.db import Database
+    from app.schema import init_schema
+
+    url = _existing_url(url)
     database = Database(url, pool_size=4)
     init_schema(database.engine)
     return database, url
@@ -316,6 +324,62 @@ def cmd_password(a: argparse.Namespace) -> int:
     return 0
 
 
+# -- the database's schema (app/schema.py: Alembic revisions) ----------------------------------------
+
+def _shown(url: str) -> str:
+    from sqlalchemy.engine import make_url
+
+    return make_url(url).render_as_string(hide_password=True)
+
+
+def cmd_db_current(a: argparse.Namespace) -> int:
+    from app.db import READ, make_engine
+    from app.schema import describe, inspect_version
+
+    url = _existing_url(a.db)
+    engine = make_engine(url, READ, pool_size=1)
+    try:
+        with engine.connect() as conn:
+            found = inspect_version(conn)
+    finally:
+        engine.dispose()
+    print(f"{_shown(url)}: {describe(found)}")
+    return 0
+
+
+def cmd_db_upgrade(a: argparse.Namespace) -> int:
+    from app.db import make_engine
+    from app.schema import SCHEMA_VERSION, init_schema, inspect_version, revision
+
+    url = _existing_url(a.db)
+    engine = make_engine(url, pool_size=1)
+    try:
+        with engine.connect() as conn:
+            found = inspect_version(conn)
+        before = init_schema(engine)          # a SchemaError: one line (app/cli.py)
+    finally:
+        engine.dispose()
+    head = f"schema version {SCHEMA_VERSION} ({revision(SCHEMA_VERSION)})"
+    if before == SCHEMA_VERSION:
+        print(f"{_shown(url)}: at {head} already; nothing to do")
+    elif before == 0:
+        print(f"{_shown(url)}: was empty; created {head}")
+    else:
+        old = " (from before Alembic; its schema_version table is dropped)" if found.revision is None else ""
+        print(f"{_shown(url)}: upgraded schema version {before}{old} to {head}")
+    return 0
+
+
+def register_db_commands(sub: argparse._SubParsersAction) -> None:
+    up = sub.add_parser("upgrade", help="upgrade the database's schema to this code's (back it up first: "
+                                        "docs/deploy.md); `airloc serve` does it on start too")
+    _db_arg(up)
+    up.set_defaults(func=cmd_db_upgrade)
+    cur = sub.add_parser("current", help="the database's schema version, and what `airloc db upgrade` would do")
+    _db_arg(cur)
+    cur.set_defaults(func=cmd_db_current)
+
+
 def _db_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--db", help="database URL (default: AIRLOC_DATABASE_URL or sqlite:///var/airloc.sqlite)")
 
@@ -408,3 +472,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     st = sub.add_parser("study", help="studies: check, list, open, close, export, report, password, screenshot")
     ssub = st.add_subparsers(dest="study_cmd", required=True)
     register_study_commands(ssub)
+
+    d = sub.add_parser("db", help="the study database's schema: upgrade, current")
+    dsub = d.add_subparsers(dest="db_cmd", required=True)
+    register_db_commands(dsub)

@@ -1,5 +1,6 @@
 """The database: engines (SQLite in WAL mode by default, or PostgreSQL), and `Database`, the one
-way to a transaction. The tables are app/models.py; their versions and migrations app/schema.py.
+way to a transaction. The tables are app/models.py; their versions (Alembic's revisions) and
+migrations app/schema.py.
 """
 
 from __future__ import annotations
@@ -149,7 +150,7 @@ class Database:
     def check_writable(self) -> None:
         """Fail now, at start-up, if the database cannot be written (rather than at the first move)."""
         with self.write() as db:
-            db.execute(text("UPDATE schema_version SET version = version"))
+            db.execute(text("UPDATE alembic_version SET version_num = version_num"))
 
     def dispose(self) -> None:
         self.write_engine.dispose()

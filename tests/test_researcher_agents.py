@@ -21,7 +21,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 from app import models as m  # noqa: E402
 from app.cli import main as cli  # noqa: E402
 from app.db import make_engine  # noqa: E402
-from app.schema import SCHEMA_VERSION, init_schema  # noqa: E402
+from app.schema import SCHEMA_VERSION, current_version, init_schema  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.studies import StudyError, parse_study  # noqa: E402
@@ -292,14 +292,9 @@ def test_uploaded_checkpoints_are_checked_before_they_are_kept(dataset, ck, tmp_
 
 def test_migration_adds_the_researcher_tables_to_a_version_1_database(tmp_path):
     engine = make_engine(f"sqlite:///{tmp_path}/db.sqlite")
-    init_schema(engine, target=1)
-    with engine.begin() as conn:          # what a version 1 database looked like
-        for name in m.NEW_IN_V2:
-            conn.execute(text(f"DROP TABLE {name}"))
-        conn.execute(text("DROP INDEX ux_plays_agent_game"))
+    init_schema(engine, target=1)          # a version 1 database (its Alembic revision, v1)
     assert "agents" not in inspect(engine).get_table_names()
     assert init_schema(engine) == 1
-    with engine.connect() as conn:
-        assert conn.execute(text("SELECT version FROM schema_version")).scalar_one() == SCHEMA_VERSION
+    assert current_version(engine) == SCHEMA_VERSION
     assert set(m.NEW_IN_V2) <= set(inspect(engine).get_table_names())
     assert "ux_plays_agent_game" in {i["name"] for i in inspect(engine).get_indexes("plays")}

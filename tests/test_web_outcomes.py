@@ -12,14 +12,14 @@ import re
 import warnings
 
 import pytest
-from sqlalchemy import inspect, select, text
+from sqlalchemy import inspect, select
 
 warnings.filterwarnings("ignore", message=".*httpx.*")
 from fastapi.testclient import TestClient  # noqa: E402
 
 from app import models as m  # noqa: E402
 from app.db import Base, make_engine  # noqa: E402
-from app.schema import SCHEMA_VERSION, init_schema  # noqa: E402
+from app.schema import SCHEMA_VERSION, current_version, init_schema  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.services import sweep  # noqa: E402
 from app.settings import Settings  # noqa: E402
@@ -221,15 +221,10 @@ def test_statuses_on_the_researcher_pages_and_in_the_exports(dataset, tmp_path):
 
 def test_migration_to_version_4_adds_the_columns(tmp_path):
     engine = make_engine(f"sqlite:///{tmp_path}/db.sqlite")
-    init_schema(engine, target=3)
-    with engine.begin() as conn:          # what a version 3 database looked like
-        for table, columns in m.NEW_COLUMNS_IN_V4.items():
-            for c in columns:
-                conn.execute(text(f"ALTER TABLE {table} DROP COLUMN {c}"))
+    init_schema(engine, target=3)          # a version 3 database (its Alembic revision, v3)
     assert "pilot" not in {c["name"] for c in inspect(engine).get_columns("participants")}
     assert init_schema(engine) == 3
-    with engine.connect() as conn:
-        assert conn.execute(text("SELECT version FROM schema_version")).scalar_one() == SCHEMA_VERSION >= 4
+    assert current_version(engine) == SCHEMA_VERSION >= 4
     for table, columns in m.NEW_COLUMNS_IN_V4.items():
         have = {c["name"] for c in inspect(engine).get_columns(table)}
         assert set(columns) <= have, table
