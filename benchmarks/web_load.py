@@ -235,11 +235,12 @@ def main() -> None:
                                           cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         load_before = os.getloadavg()
         servers = [p.pid for p in (proc, worker) if p is not None]
-        cpu_before = tree_cpu_s(servers)
+        cpu_before, own_before = tree_cpu_s(servers), time.process_time()
         try:
             st, wall = asyncio.run(run(args, base))
             load_after = os.getloadavg()
             server_cpu = tree_cpu_s(servers) - cpu_before
+            client_cpu = time.process_time() - own_before
             t = time.perf_counter()
             try:        # is the server still answering once the participants have gone?
                 r = httpx.get(base + "/researcher/login", timeout=30)
@@ -274,6 +275,7 @@ def main() -> None:
         "server_cpu_s": round(server_cpu, 1) if servers else None,
         "server_cpu_ms_per_request": round(1000 * server_cpu / max(1, sum(len(v) for v in st.lat.values())), 2)
         if servers else None,
+        "load_generator_cpu_s": round(client_cpu, 1),      # this script's own CPU (same machine)
         "researcher_page_after_ms": researcher_ms,
         "sigterm_stopped_server": all(stopped) if stopped else None,
         "loadavg_before": [round(x, 2) for x in load_before], "loadavg_after": [round(x, 2) for x in load_after],
