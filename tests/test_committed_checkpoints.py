@@ -80,12 +80,34 @@ def default_dataset(tmp_path_factory):
     return PreparedDataset.open(synth.ensure_default(tmp_path_factory.mktemp("fresh") / "synth", progress=False))
 
 
-def test_synth_checkpoints_match_the_default_a_fresh_machine_generates(default_dataset):
-    """The demo study compares participants with these files, so the data they were trained on
-    must be the data that `airloc serve` generates."""
-    for path in FILES:
-        if path.parent.name == "synth":
-            assert checkpoint.load(path)["meta"]["dataset_hash"] == default_dataset.hash, path
+SYNTH_RESULTS = PROJECT_ROOT / "docs" / "results" / "synth-test.md"
+
+
+def _published_row(results: Path, agent: str, games: int) -> list[str]:
+    for line in results.read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) >= 10 and cells[0] == agent and cells[1] == "argmax" and cells[2] == "10" and cells[3] == str(games):
+            return cells
+    raise AssertionError(f"{agent} has no argmax T = 10 row in {results}")
+
+
+@pytest.mark.parametrize("spec, name", [
+    ("airloc:checkpoints/synth/airloc.pt", "airloc"),
+    ("privileged-local:checkpoints/synth/embedder.pt", "privileged-local"),
+    ("global:checkpoints/synth/global.pt", "global"),
+])
+def test_synth_checkpoints_replay_their_numbers_on_the_default_a_fresh_machine_generates(default_dataset, spec, name):
+    """The demo study compares participants with these files, so on the data `airloc serve`
+    generates they must play as published. (Not its hash: the generator's pixels can differ by
+    one level between CPUs - the files were trained on data hashed 788f90fb..., an AMD EPYC
+    machine generates 7ac4a1a0... - while every game plays out the same; docs/data.md.)"""
+    s = summarize(play_unit(build(spec), default_dataset, default_dataset.games("test", 10), ARGMAX))
+    row = _published_row(SYNTH_RESULTS, name, 108)
+    assert s.games == 108
+    assert f"{s.success_pct:.1f}" == row[4]
+    assert (f"{s.step_ratio:.2f}" if s.step_ratio is not None else "–") == row[6]
+    assert f"{s.steps:.2f}" == row[8]
+    assert f"{s.residual_distance:.2f}" == row[9]
 
 
 def test_demo_study_agents_build_and_play(default_dataset):
