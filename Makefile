@@ -29,7 +29,7 @@ serve: install
 	$(VENV)/bin/airloc serve --host $(HOST) --port $(PORT)
 
 # The whole suite on SQLite, then the web tests again on PostgreSQL (skipped where it is absent).
-WEB_TESTS := tests/test_web_*.py tests/test_researcher*.py tests/test_study_sim.py
+WEB_TESTS := tests/app/test_web_*.py tests/app/test_researcher*.py tests/app/test_study_sim.py
 
 test: install browser postgres
 	$(PY) -m pytest -q

@@ -4,7 +4,7 @@ of the newest (the head). `init_schema` runs at every start (`airloc serve`, `ai
 `airloc study` tools) and in `airloc db upgrade`:
 
 - a new (empty) database gets its tables by running every revision from v1, the path every
-  older database took, so a new database checks the revisions themselves (tests/test_web_db.py
+  older database took, so a new database checks the revisions themselves (tests/app/test_web_db.py
   also compares the result with app/models.py);
 - a database at an older revision is upgraded to the head;
 - a database from before Alembic (its version N in a one-row `schema_version` table) is stamped
@@ -26,7 +26,7 @@ app/models.py (a database at the head in var/dev.sqlite, say):
         command.revision(alembic_config('sqlite:///var/dev.sqlite'), 'what changed', autogenerate=True, rev_id='v6')"
 
 then make the new file self-contained (its own column types, never app.models), raise
-`SCHEMA_VERSION`, and run tests/test_web_db.py (the head must be v<SCHEMA_VERSION>, and the
+`SCHEMA_VERSION`, and run tests/app/test_web_db.py (the head must be v<SCHEMA_VERSION>, and the
 revisions must end at exactly the models, on SQLite and PostgreSQL).
 (Apart from app/db.py so that the engine module never imports Alembic or the tables.)
 """

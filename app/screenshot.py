@@ -9,7 +9,7 @@ from pathlib import Path
 from sqlalchemy import select
 
 from app import models as m
-from app.testing import running_server
+from app.local_server import running_server
 from model.io import atomic_write_bytes
 
 CHROMIUM = Path("/usr/bin/chromium")

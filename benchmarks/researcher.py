@@ -20,6 +20,7 @@ import json
 import statistics
 import tempfile
 import threading
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -32,7 +33,8 @@ from app.main import create_app  # noqa: E402
 from app.services import exports as ex  # noqa: E402
 from app.services import statistics as stats  # noqa: E402
 from app.settings import Settings  # noqa: E402
-from app.testing import (TEST_PASSWORD, agent_checkpoint, agents_toml, build_test_dataset,  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the tests' helpers
+from helpers import (TEST_PASSWORD, agent_checkpoint, agents_toml, build_test_dataset,  # noqa: E402
                          researcher_client, start_and_goal, study_toml, wait_for_agents)
 from model.env.grid import chebyshev, move  # noqa: E402
 from model.paths import CHECKPOINTS_DIR, datasets_dir  # noqa: E402

@@ -135,7 +135,8 @@ async def participant(base: str, i: int, st: Stats, args, start_at: float, deadl
 
 
 def start_server(args, tmp: Path) -> tuple[subprocess.Popen, str, str]:
-    from app.testing import build_test_dataset, free_port, study_toml
+    sys.path.insert(0, str(ROOT / "tests"))      # the tests' helpers: a small generated dataset, a study file
+    from helpers import build_test_dataset, free_port, study_toml
 
     ds = build_test_dataset(tmp / "data", sizes=((1520, 1010),) * 6, fractions=(0.34, 0.33, 0.33))
     per = {d: args.games // 4 + (d <= args.games % 4) for d in (1, 2, 3, 4)}

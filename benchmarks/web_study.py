@@ -12,6 +12,7 @@ import argparse
 import json
 import statistics
 import tempfile
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -22,7 +23,8 @@ from fastapi.testclient import TestClient  # noqa: E402
 
 from app.main import create_app  # noqa: E402
 from app.settings import Settings  # noqa: E402
-from app.testing import build_test_dataset, study_toml  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))  # the tests' helpers
+from helpers import build_test_dataset, study_toml  # noqa: E402
 from model.paths import datasets_dir  # noqa: E402
 
 

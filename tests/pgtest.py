@@ -41,7 +41,7 @@ def _as_postgres(cmd: list[str]) -> list[str]:
 
 
 def _start() -> dict:
-    from app.testing import free_port
+    from app.local_server import free_port
 
     bindir = _bindir()
     if bindir is None:

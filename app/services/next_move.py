@@ -10,7 +10,7 @@ same answer (`games.render`).
 Only the ordinary case comes here; anything else - no or someone else's cookie, a repeated or
 wrong step, a game not running, a deadline passed, a participant back after a timeout - returns
 None before writing anything, and the caller plays the move through games.move, which owns
-every such rule. tests/test_web_move_paths.py plays random games both ways and compares the
+every such rule. tests/app/test_web_move_paths.py plays random games both ways and compares the
 answers and the stored rows.
 """
 

@@ -14,7 +14,7 @@ ms per action        mean wall time an agent took to choose a move (humans: reac
 time used            all games: seconds per game (humans: on the clock; agents: time to choose)
 success by difficulty, and a Wilson 95% interval for success (scipy's binomtest).
 
-docs/evaluation.md states the same definitions; tests/test_eval_metrics.py checks them on
+docs/evaluation.md states the same definitions; tests/model/test_eval_metrics.py checks them on
 hand-made trajectories.
 """
 

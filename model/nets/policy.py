@@ -136,7 +136,7 @@ class AirLocPolicy(nn.Module):
         "fused" calls the nn.LSTM module, the reference (bit-identical to the original release,
         which converted checkpoints replay); "cell" is its gates written out (`_lstm_cell`), what
         trained agents use: a fused single-layer LSTM is slow to backpropagate one step at a time
-        on a CPU, and ~4x slower for one game. Equal to float rounding (tests/test_nets.py)."""
+        on a CPU, and ~4x slower for one game. Equal to float rounding (tests/model/test_nets.py)."""
         x = e
         if self.cfg.use_position:
             x = x + (position_code if position_code is not None else encode(position, self.cfg.position))

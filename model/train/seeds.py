@@ -13,7 +13,7 @@ each seed's best validation score and the mean +- sd (sample sd, n - 1) and medi
 median seed: the middle one by score; for an even count the lower of the two middle ones).
 
 `--resume` goes on with every seed that did not finish: a seed with a state.pt resumes from it
-(the run that was not interrupted, bit for bit: tests/test_train_seeds.py), a seed that never
+(the run that was not interrupted, bit for bit: tests/model/test_train_seeds.py), a seed that never
 saved a state starts again from scratch, and a seed whose final.pt has reached --iters (and whose
 --out exists) is skipped. Settings that differ from a seed's run are refused before anything
 starts, as for one run. Ctrl-C stops every running seed at its next iteration (each saves its

@@ -18,7 +18,7 @@ from app import models as m
 from app.main import create_app
 from app.screenshot import CHROMIUM
 from app.settings import Settings
-from app.testing import ARTIFACTS, build_test_dataset, running_server, shot, start_and_goal, study_toml
+from helpers import ARTIFACTS, build_test_dataset, running_server, shot, start_and_goal, study_toml
 from model.env.grid import ACTION_TABLE, action_table, chebyshev, move
 from pgtest import db_url
 

@@ -30,7 +30,7 @@ from model.records import GameSpec, Step, Trajectory
 from pgtest import db_url, postgres_url
 
 NOW = datetime(2030, 1, 1, tzinfo=timezone.utc)
-DATA = Path(__file__).parent / "data"
+DATA = Path(__file__).resolve().parents[1] / "data"
 T = "2030-01-01 00:00:00"
 
 
@@ -309,7 +309,7 @@ def test_db_commands(tmp_path, url, engine, capsys):
 
 def test_the_migrations_ship_in_the_package():
     """A non-editable install carries env.py, the template and every revision (package data)."""
-    conf = tomllib.loads((Path(__file__).parent.parent / "pyproject.toml").read_text())["tool"]["setuptools"]
+    conf = tomllib.loads((Path(__file__).resolve().parents[2] / "pyproject.toml").read_text())["tool"]["setuptools"]
     assert conf["packages"]["find"].get("namespaces", True)      # app.migrations.versions: no __init__.py
     assert "script.py.mako" in conf["package-data"]["app.migrations"]
     assert (MIGRATIONS / "env.py").is_file() and (MIGRATIONS / "script.py.mako").is_file()

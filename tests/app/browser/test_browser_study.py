@@ -14,7 +14,7 @@ from app import models as m
 from app.main import create_app
 from app.settings import Settings
 from app.screenshot import CHROMIUM
-from app.testing import build_test_dataset, running_server, shot, study_toml
+from helpers import build_test_dataset, running_server, shot, study_toml
 from model.env.grid import move
 from pgtest import db_url
 

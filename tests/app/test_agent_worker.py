@@ -22,7 +22,7 @@ from app import models as m
 from app.main import create_app
 from app.services import agent_games as ag
 from app.settings import Settings
-from app.testing import TEST_PASSWORD, agents_toml, build_test_dataset, researcher_client, study_toml, wait_for_agents
+from helpers import TEST_PASSWORD, agents_toml, build_test_dataset, researcher_client, study_toml, wait_for_agents
 from app.worker import Worker, claim, requeue_stale
 from model.agents import registry
 from model.paths import PROJECT_ROOT
@@ -38,7 +38,7 @@ def dataset(tmp_path_factory):
 
 @pytest.fixture(autouse=True)
 def test_kinds(monkeypatch):
-    """The test agents, here as in the worker processes (tests/agent_worker_boot.py)."""
+    """The test agents, here as in the worker processes (tests/app/agent_worker_boot.py)."""
     for name, kind in agent_worker_boot.KINDS.items():
         monkeypatch.setitem(registry.KINDS, name, kind)
 

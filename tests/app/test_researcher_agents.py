@@ -25,7 +25,7 @@ from app.schema import SCHEMA_VERSION, current_version, init_schema  # noqa: E40
 from app.main import create_app  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.studies import StudyError, parse_study  # noqa: E402
-from app.testing import (TEST_PASSWORD, agent_checkpoint, agents_toml, build_test_dataset,  # noqa: E402
+from helpers import (TEST_PASSWORD, agent_checkpoint, agents_toml, build_test_dataset,  # noqa: E402
                          researcher_client, study_toml, wait_for_agents)
 from model import checkpoint  # noqa: E402
 from model.agents import registry  # noqa: E402

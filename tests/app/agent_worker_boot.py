@@ -1,5 +1,5 @@
 """Test agents for the agent-worker tests, and `airloc ...` with them registered (the tests run
-`python tests/agent_worker_boot.py worker --db URL ...` as a worker process).
+`python tests/app/agent_worker_boot.py worker --db URL ...` as a worker process).
 
 - `slow-test`: thinks AIRLOC_TEST_THINK_S seconds per move, and not before the file named by
   AIRLOC_TEST_GATE exists (when set): a worker can be caught in the middle of a game.
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from model.agents import registry  # noqa: E402
 from model.agents.base import Agent  # noqa: E402

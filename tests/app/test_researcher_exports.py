@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.services import exports as ex  # noqa: E402
 from app.settings import Settings  # noqa: E402
-from app.testing import TEST_PASSWORD, agents_toml, build_test_dataset, researcher_client, study_toml  # noqa: E402
+from helpers import TEST_PASSWORD, agents_toml, build_test_dataset, researcher_client, study_toml  # noqa: E402
 from pgtest import db_url  # noqa: E402
 
 

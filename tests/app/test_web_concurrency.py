@@ -20,10 +20,10 @@ from sqlalchemy import create_engine, func, select, text
 from app import models as m
 from app.main import create_app
 from app.settings import Settings
-from app.testing import build_test_dataset, free_port, running_server, study_toml
+from helpers import build_test_dataset, free_port, running_server, study_toml
 from pgtest import db_url, postgres_url
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

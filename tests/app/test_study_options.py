@@ -24,7 +24,7 @@ from app.main import create_app  # noqa: E402
 from app.services import sweep  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.studies import StudyError, parse_study  # noqa: E402
-from app.testing import (TEST_PASSWORD, FakeClock, agent_checkpoint, agents_toml, build_test_dataset,  # noqa: E402
+from helpers import (TEST_PASSWORD, FakeClock, agent_checkpoint, agents_toml, build_test_dataset,  # noqa: E402
                          researcher_client, start_and_goal, study_toml)
 from model.env.grid import chebyshev, move  # noqa: E402
 

@@ -23,7 +23,7 @@ from app import models as m  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.schemas import GameOut, GridOut, SeenOut, SessionOut  # noqa: E402
 from app.settings import Settings  # noqa: E402
-from app.testing import FakeClock, build_test_dataset, study_toml  # noqa: E402
+from helpers import FakeClock, build_test_dataset, study_toml  # noqa: E402
 from model.env.grid import chebyshev, move  # noqa: E402
 from model.env.patches import patch_at  # noqa: E402
 from pgtest import db_url  # noqa: E402

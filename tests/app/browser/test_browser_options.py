@@ -18,7 +18,7 @@ from app.main import create_app
 from app.screenshot import CHROMIUM
 from app.services import sweep
 from app.settings import Settings
-from app.testing import (ARTIFACTS, TEST_PASSWORD, build_test_dataset, free_port, researcher_client,
+from helpers import (ARTIFACTS, TEST_PASSWORD, build_test_dataset, free_port, researcher_client,
                          running_server, shot, start_and_goal, study_toml)
 from model.env.grid import chebyshev, move
 

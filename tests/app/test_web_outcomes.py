@@ -23,7 +23,7 @@ from app.schema import SCHEMA_VERSION, current_version, init_schema  # noqa: E40
 from app.main import create_app  # noqa: E402
 from app.services import sweep  # noqa: E402
 from app.settings import Settings  # noqa: E402
-from app.testing import (TEST_PASSWORD, FakeClock, build_test_dataset, researcher_client,  # noqa: E402
+from helpers import (TEST_PASSWORD, FakeClock, build_test_dataset, researcher_client,  # noqa: E402
                          start_and_goal, study_toml)
 from model.env.grid import chebyshev, move  # noqa: E402
 

@@ -25,7 +25,7 @@ from app.main import create_app  # noqa: E402
 from app.services import exports as ex  # noqa: E402
 from app.services.records import store_trajectory  # noqa: E402
 from app.settings import Settings  # noqa: E402
-from app.testing import (TEST_PASSWORD, FakeClock, agents_toml, build_test_dataset,  # noqa: E402
+from helpers import (TEST_PASSWORD, FakeClock, agents_toml, build_test_dataset,  # noqa: E402
                          researcher_client, start_and_goal, study_toml, wait_for_agents)
 from model.env.grid import chebyshev, move  # noqa: E402
 from model.records import GameSpec, Step, Trajectory  # noqa: E402

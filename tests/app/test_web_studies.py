@@ -9,7 +9,7 @@ import pytest
 from app.cli import main as cli
 from app.services.studies import open_study
 from app.studies import StudyError, load_study, parse_study
-from app.testing import build_test_dataset, study_toml
+from helpers import build_test_dataset, study_toml
 from model.paths import PROJECT_ROOT
 
 

@@ -15,7 +15,7 @@ from fastapi.testclient import TestClient  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from app.screenshot import CHROMIUM  # noqa: E402
-from app.testing import (TEST_PASSWORD, agent_checkpoint, agents_toml, build_test_dataset,  # noqa: E402
+from helpers import (TEST_PASSWORD, agent_checkpoint, agents_toml, build_test_dataset,  # noqa: E402
                          running_server, shot, start_and_goal, study_toml, wait_for_agents)
 from model.env.grid import chebyshev, move  # noqa: E402
 from pgtest import db_url  # noqa: E402

@@ -24,7 +24,7 @@ from app.main import create_app  # noqa: E402
 from app.services import researcher as rs  # noqa: E402
 from app.services import researcher_auth as auth  # noqa: E402
 from app.settings import Settings  # noqa: E402
-from app.testing import (TEST_PASSWORD, FakeClock, agents_toml, build_test_dataset,  # noqa: E402
+from helpers import (TEST_PASSWORD, FakeClock, agents_toml, build_test_dataset,  # noqa: E402
                          csrf_of, researcher_client, start_and_goal, study_toml)
 from model.env.grid import chebyshev, move  # noqa: E402
 from pgtest import db_url  # noqa: E402

@@ -16,7 +16,7 @@ from app.services import assignment, games, presence, progress
 from app.services import participants as pp
 from app.services.studies import open_study, register
 from app.studies import parse_study
-from app.testing import FakeClock, build_test_dataset, study_toml
+from helpers import FakeClock, build_test_dataset, study_toml
 
 MIX = {1: 2, 2: 2, 3: 2, 4: 2}     # 8 scored games from a list of 6 per difficulty
 

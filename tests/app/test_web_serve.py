@@ -16,7 +16,7 @@ from app.main import create_app
 from app.services import studies as st
 from app.settings import Settings
 from app.studies import StudyError, parse_study
-from app.testing import build_test_dataset, free_port, study_toml
+from helpers import build_test_dataset, free_port, study_toml
 from model.paths import PROJECT_ROOT
 
 

@@ -28,7 +28,7 @@ from app import models as m  # noqa: E402
 from app.cli import main as cli  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.settings import Settings  # noqa: E402
-from app.testing import (TEST_PASSWORD, FakeClock, agent_checkpoint, agents_toml, build_test_dataset,  # noqa: E402
+from helpers import (TEST_PASSWORD, FakeClock, agent_checkpoint, agents_toml, build_test_dataset,  # noqa: E402
                          researcher_client, study_toml, wait_for_agents)
 from model.agents.airloc import AirLocAgent  # noqa: E402
 from model.agents.baselines import Privileged, PrivilegedRandom  # noqa: E402

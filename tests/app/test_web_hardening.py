@@ -19,10 +19,10 @@ from fastapi.testclient import TestClient  # noqa: E402
 from app import models as m  # noqa: E402
 from app.main import create_app  # noqa: E402
 from app.settings import Settings  # noqa: E402
-from app.testing import TEST_PASSWORD, build_test_dataset, running_server, start_and_goal, study_toml  # noqa: E402
+from helpers import TEST_PASSWORD, build_test_dataset, running_server, start_and_goal, study_toml  # noqa: E402
 from model.rules import move  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

@@ -1,18 +1,17 @@
-"""Helpers for tests and tools that run the study app: a settable clock, a study file for
-any prepared dataset, a real server on a free local port and screenshots (for browser tests)."""
+"""Helpers for the tests and the benchmarks that run the study app: a settable clock, a study
+file for any prepared dataset, a small generated dataset, researcher logins, agent checkpoints
+and screenshots (for browser tests). A real server on a free local port: app/local_server.py."""
 
 from __future__ import annotations
 
-import socket
-import threading
 import time
-from contextlib import contextmanager
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
-from typing import Iterator
+
+from app.local_server import free_port, running_server  # noqa: F401  (the tests import them from here)
 
 
-ARTIFACTS = Path(__file__).resolve().parent.parent / "tests" / "artifacts"   # the browser tests' screenshots
+ARTIFACTS = Path(__file__).resolve().parent / "artifacts"   # the browser tests' screenshots
 
 
 def shot(page, name: str, folder: Path = ARTIFACTS) -> Path:
@@ -65,36 +64,6 @@ instructions = """Find the goal.
 
 - Q W E, A D, Z X C move you."""
 ''' + extra
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@contextmanager
-def running_server(app, port: int | None = None) -> Iterator[str]:
-    """Serve `app` with uvicorn in a thread on 127.0.0.1; yields the base URL."""
-    import uvicorn
-
-    port = port or free_port()
-    from app.commands import server_options
-
-    opts = server_options(app.state.settings) if hasattr(app.state, "settings") else {}
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", **opts))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 20
-    while not server.started:
-        if time.monotonic() > deadline or not thread.is_alive():
-            raise RuntimeError("the test server did not start")
-        time.sleep(0.02)
-    try:
-        yield f"http://127.0.0.1:{port}"
-    finally:
-        server.should_exit = True
-        thread.join(10)
 
 
 def build_test_dataset(root: Path, sizes: tuple[tuple[int, int], ...] = ((1020, 510), (520, 510), (520, 510)),
