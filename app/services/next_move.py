@@ -21,7 +21,7 @@ import secrets
 from datetime import datetime
 from typing import Any, Mapping
 
-from sqlalchemy import insert, select, update
+from sqlalchemy import bindparam, insert, select, update
 from sqlalchemy.orm import Session
 
 from app import models as m
@@ -30,19 +30,26 @@ from app.services import participants as pp
 from app.services.studies import LoadedStudy
 from model.env.grid import N_ACTIONS, GameState
 
-P, G, U = m.Play.__table__.c, m.Game.__table__.c, m.Participant.__table__.c
+PLAYS, GAMES, PEOPLE = m.Play.__table__, m.Game.__table__, m.Participant.__table__
+MOVES, TOKENS, EVENTS = m.Move.__table__, m.PatchToken.__table__, m.Event.__table__
+P, G, U, MV, TK = PLAYS.c, GAMES.c, PEOPLE.c, MOVES.c, TOKENS.c
 
+# Built once, with bound parameters: building a statement per call (and its cache key) cost more
+# than running it. Executed on the session's connection, past the ORM's execute machinery.
 _PLAY = (select(P.id, P.token, P.study_id, P.participant_id, P.practice, P.status, P.time_limit_s,
                 P.started_at, P.deadline_at, G.area_id, G.start_row, G.start_col, G.goal_row, G.goal_col,
                 G.max_moves, U.state, U.cookie_hash, U.last_seen_at)
-         .select_from(m.Play.__table__.join(m.Game.__table__, G.key == P.game_key)
-                      .join(m.Participant.__table__, U.id == P.participant_id))
-         .with_for_update(of=m.Play.__table__))      # PostgreSQL: one move of a game at a time
-_MOVES = select(m.Move.__table__.c.step, m.Move.__table__.c.action, m.Move.__table__.c.from_row,
-                m.Move.__table__.c.from_col, m.Move.__table__.c.to_row, m.Move.__table__.c.to_col)
-_TOKENS = select(m.PatchToken.__table__.c.role, m.PatchToken.__table__.c.row, m.PatchToken.__table__.c.col,
-                 m.PatchToken.__table__.c.token)
-_PLAYS = select(P.id, P.practice, P.status, P.ordinal)
+         .select_from(PLAYS.join(GAMES, G.key == P.game_key).join(PEOPLE, U.id == P.participant_id))
+         .where(P.token == bindparam("token"))
+         .with_for_update(of=PLAYS))      # PostgreSQL: one move of a game at a time
+_MOVES = (select(MV.step, MV.action, MV.from_row, MV.from_col, MV.to_row, MV.to_col)
+          .where(MV.play_id == bindparam("play")).order_by(MV.step))
+_TOKENS = select(TK.role, TK.row, TK.col, TK.token).where(TK.play_id == bindparam("play"))
+_PLAYS = select(P.id, P.practice, P.status, P.ordinal).where(P.participant_id == bindparam("person"))
+_ADD_MOVE, _ADD_TOKEN, _ADD_EVENT = insert(MOVES), insert(TOKENS), insert(EVENTS)
+# (SET columns come from the parameters' names; the b_ names are the WHERE's)
+_SET_PLAY = update(PLAYS).where(P.id == bindparam("b_play"))
+_SET_PERSON = update(PEOPLE).where(U.id == bindparam("b_person"))
 
 
 def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cookies: Mapping[str, str],
@@ -51,7 +58,8 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
     ordinary case."""
     if not 0 <= action < N_ACTIONS:
         return None
-    g = db.execute(_PLAY.where(P.token == token)).first()
+    conn = db.connection()
+    g = conn.execute(_PLAY, {"token": token}).first()
     if g is None or g.study_id not in study_of or g.status != m.STARTED or g.state == m.TIMED_OUT:
         return None
     if g.deadline_at is not None and now >= g.deadline_at:
@@ -60,7 +68,7 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
     if not secret or len(secret) > 100 or not hmac.compare_digest(pp.hash_secret(secret), g.cookie_hash):
         return None
     s = study_of[g.study_id]
-    moves = db.execute(_MOVES.where(m.Move.__table__.c.play_id == g.id).order_by(m.Move.__table__.c.step)).all()
+    moves = conn.execute(_MOVES, {"play": g.id}).all()
     if step != len(moves):
         return None
 
@@ -73,36 +81,35 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
     before = state.position
     state.step(action)
 
-    tokens = [tuple(t) for t in db.execute(_TOKENS.where(m.PatchToken.__table__.c.play_id == g.id))]
+    tokens = [tuple(t) for t in conn.execute(_TOKENS, {"play": g.id})]
     time_left = None if g.deadline_at is None else max(0.0, (g.deadline_at - now).total_seconds())
-    db.execute(insert(m.Move.__table__).values(
-        play_id=g.id, step=step, action=action, from_row=before[0], from_col=before[1],
-        to_row=state.position[0], to_col=state.position[1], outcome=state.outcome, server_at=now,
-        reaction_ms=reaction_ms, time_left_s=time_left))
+    conn.execute(_ADD_MOVE, {
+        "play_id": g.id, "step": step, "action": action, "from_row": before[0], "from_col": before[1],
+        "to_row": state.position[0], "to_col": state.position[1], "outcome": state.outcome, "server_at": now,
+        "reaction_ms": reaction_ms, "time_left_s": time_left, "probs": None, "think_ms": None})
     if not any(t[0] == games.SEEN and (t[1], t[2]) == state.position for t in tokens):
         t = (games.SEEN, state.position[0], state.position[1], secrets.token_urlsafe(18))
-        db.execute(insert(m.PatchToken.__table__).values(play_id=g.id, role=t[0], row=t[1], col=t[2], token=t[3]))
+        conn.execute(_ADD_TOKEN, {"play_id": g.id, "role": t[0], "row": t[1], "col": t[2], "token": t[3]})
         tokens.append(t)
     changes: dict[str, Any] = {"n_moves": state.moves_made}
     if state.done:
         changes.update(status=m.DONE, outcome=state.outcome, ended_at=now,
                        final_row=state.position[0], final_col=state.position[1])
-    db.execute(update(m.Play.__table__).where(P.id == g.id).values(**changes))
+    conn.execute(_SET_PLAY, {"b_play": g.id, **changes})
     if now - g.last_seen_at >= pp.TOUCH_EVERY:           # (presence.touch, for a participant not timed out)
-        db.execute(update(m.Participant.__table__).where(U.id == g.participant_id).values(last_seen_at=now))
+        conn.execute(_SET_PERSON, {"b_person": g.participant_id, "last_seen_at": now})
 
     number = of = None
     if not g.practice or (state.done and g.state == m.PLAYING):
-        plays = db.execute(_PLAYS.where(P.participant_id == g.participant_id)).all()   # (after the update)
+        plays = conn.execute(_PLAYS, {"person": g.participant_id}).all()   # (after the update)
         scored = pp.scored_of(plays)
         if not g.practice:
             number, of = [x.id for x in scored].index(g.id) + 1, len(scored)
         if state.done and g.state == m.PLAYING and scored and all(x.status == m.DONE for x in scored):
             # (pp.after_play: the last scored game finishes the participant)
-            db.execute(update(m.Participant.__table__).where(U.id == g.participant_id)
-                       .values(state=m.FINISHED, finished_at=now))
-            db.execute(insert(m.Event.__table__).values(study_id=g.study_id, participant_id=g.participant_id,
-                                                        play_id=None, kind="finished", at=now))
+            conn.execute(_SET_PERSON, {"b_person": g.participant_id, "state": m.FINISHED, "finished_at": now})
+            conn.execute(_ADD_EVENT, {"study_id": g.study_id, "participant_id": g.participant_id, "play_id": None,
+                                      "kind": "finished", "at": now, "client_ms": None, "detail": None})
 
     return games.render(
         s.grid, token=g.token, practice=g.practice, status=changes.get("status", g.status),
