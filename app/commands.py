@@ -67,8 +67,12 @@ def cmd_serve(a: argparse.Namespace) -> int:
                                            f"`airloc worker --db {settings.database_url}` (not by this server)"))
     opts = server_options(settings)
     if a.workers > 1:
+        # uvicorn restarts a worker that does not answer its health check within this time, and a
+        # new one must start within it too: at uvicorn's 5 s a worker busy with a launch (or its
+        # replacement, still importing on a loaded machine) was killed again and again and the
+        # server stopped answering (400 participants, 2 workers, 2 cores; docs/study.md "Load").
         uvicorn.run("app.main:app_from_environment", factory=True, workers=a.workers, host=settings.host,
-                    port=settings.port, log_level=a.log_level, **opts)
+                    port=settings.port, log_level=a.log_level, timeout_worker_healthcheck=60, **opts)
     else:
         uvicorn.run(app, host=settings.host, port=settings.port, log_level=a.log_level, **opts)
     return 0

@@ -151,7 +151,8 @@ def start_server(args, tmp: Path) -> tuple[subprocess.Popen, str, str]:
     if args.agent_worker:
         cmd += ["--no-agent-thread"]
     env = {**os.environ, "AIRLOC_RESEARCHER_PASSWORD": "load test password"}
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    log = open(tmp / "server.log", "w")          # the server's own messages (tail printed on errors)
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log, text=True)
     base = f"http://127.0.0.1:{port}"
     t0 = time.monotonic()
     while time.monotonic() - t0 < 60:
@@ -161,7 +162,7 @@ def start_server(args, tmp: Path) -> tuple[subprocess.Popen, str, str]:
         except httpx.HTTPError:
             pass
         if proc.poll() is not None:
-            raise RuntimeError(f"the server did not start: {proc.stderr.read()[-2000:]}")
+            raise RuntimeError(f"the server did not start: {(tmp / 'server.log').read_text()[-2000:]}")
         time.sleep(0.2)
     proc.kill()
     raise RuntimeError("the server did not answer within 60 s")
@@ -262,6 +263,9 @@ def main() -> None:
                         p.kill()
                         stopped.append(False)
         stored = stored_moves(db) if db else None
+        text = (Path(tmp) / "server.log").read_text() if not args.url else ""
+        server_log = "\n".join([x for x in text.splitlines() if re.search(r"died|[Kk]ill|[Ss]tart|Waiting|Error", x)][-30:]
+                               + ["...", text[-2000:]]) if text else ""
     out = {
         "participants": args.participants, "arrival_s": args.arrival_s,
         "pace_s": None if args.flat_out else list(args.pace), "scored_games": args.games,
@@ -282,6 +286,8 @@ def main() -> None:
         "loadavg_before": [round(x, 2) for x in load_before], "loadavg_after": [round(x, 2) for x in load_after],
         "cpus": os.cpu_count(),
     }
+    if out["errors"] and server_log:
+        out["server_log_tail"] = server_log
     print(json.dumps(out, indent=1))
 
 

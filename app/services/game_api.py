@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session, joinedload, selectinload
 from app import models as m
 from app.db import Database
 from app.errors import ApiError, not_found
-from app.services import games, next_move, progress
+from app.services import assignment, games, next_move, progress
 from app.services import participants as pp
 from app.services import presence
 from app.services.studies import LoadedStudy
@@ -78,6 +78,10 @@ def new_practice(database: Database, s: LoadedStudy, cookies, now: datetime) -> 
 
 def begin_scored(database: Database, s: LoadedStudy, cookies, now: datetime) -> dict[str, Any]:
     with database.write() as db:
+        # The study's row before anything else: on PostgreSQL an insert that names the study
+        # (an event, a play) takes a share lock on it, and two assignments that each held one
+        # while asking for the row's update lock deadlocked (400 participants, 2 workers).
+        assignment.lock_study(db, s)
         p = seen(db, s, cookies, now)
         progress.begin_scored(db, s, p, now)
         return progress.session_view(db, s, p, now)
