@@ -112,7 +112,7 @@ def render() -> str:
         "(d in 1/100^(2i/d)) the source line says how it is read here. Measured effects are on the validation split",
         "where a committed checkpoint measures them (then the test split and the dense protocol, with their",
         "sources); the ablations are single seeds of the 12,000-step schedule, and seeds of the main schedule",
-        "differ by sd 2.4 points on the fixed test list (docs/results/dubai-test.md), so differences of a few",
+        "differ by sd 2.2 points (5 seeds) on the fixed test list (docs/results/dubai-test.md), so differences of a few",
         "points are within noise.",
         "",
         "| Trainer | Setting, option | Default | Committed | The text (`--preset thesis`) | "
