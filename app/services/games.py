@@ -54,16 +54,22 @@ def spec_of(play: m.Play) -> GameSpec:
 def state_of(play: m.Play, grid: Grid) -> GameState:
     """Replay the stored moves through the rules: the one way a game's position is known."""
     spec = spec_of(play)
-    state = GameState(grid, spec.start, spec.goal, spec.max_moves)
-    for mv in play.moves:
-        before = state.position
-        state.step(mv.action)
-        if (before, state.position) != ((mv.from_row, mv.from_col), (mv.to_row, mv.to_col)):
-            raise RuntimeError(f"play {play.id} step {mv.step}: stored cells disagree with the rules")
+    state = replay(GameState(grid, spec.start, spec.goal, spec.max_moves), play.moves, play.id)
     if play.outcome == TIMEOUT:
         state.time_out()
     elif play.outcome == ABANDONED:
         state.abandon()
+    return state
+
+
+def replay(state: GameState, moves, play_id: int) -> GameState:
+    """Step `state` through stored moves (rows with step, action and from/to cells, ORM objects
+    or Core rows), checking that the stored cells are the rules' own."""
+    for mv in moves:
+        before = state.position
+        state.step(mv.action)
+        if (before, state.position) != ((mv.from_row, mv.from_col), (mv.to_row, mv.to_col)):
+            raise RuntimeError(f"play {play_id} step {mv.step}: stored cells disagree with the rules")
     return state
 
 

@@ -72,12 +72,8 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
     if step != len(moves):
         return None
 
-    state = GameState(s.grid, (g.start_row, g.start_col), (g.goal_row, g.goal_col), g.max_moves)
-    for mv in moves:                        # (as games.state_of: the stored cells must agree)
-        before = state.position
-        state.step(mv.action)
-        if (before, state.position) != ((mv.from_row, mv.from_col), (mv.to_row, mv.to_col)):
-            raise RuntimeError(f"play {g.id} step {mv.step}: stored cells disagree with the rules")
+    state = games.replay(GameState(s.grid, (g.start_row, g.start_col), (g.goal_row, g.goal_col), g.max_moves),
+                         moves, g.id)
     before = state.position
     state.step(action)
 
