@@ -32,7 +32,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
 
     import uvicorn
 
-    from app.main import create_app, prepare
+    from app.main import create_app, prepare, settle_heap
     from app.settings import Settings
 
     overrides = {k: v for k, v in (("host", a.host), ("port", a.port), ("database_url", a.db)) if v is not None}
@@ -54,6 +54,7 @@ def cmd_serve(a: argparse.Namespace) -> int:
                            "AIRLOC_STUDIES": json.dumps([str(p) for p in settings.studies])})
     else:
         app = create_app(settings)
+        settle_heap()
         studies = app.state.studies
     for s in studies.values():
         print(f"study {s.id!r} ({s.definition.title}) on dataset {s.dataset.name!r}: "

@@ -5,6 +5,7 @@ migrations app/schema.py.
 
 from __future__ import annotations
 
+import logging
 import threading
 from contextlib import contextmanager
 from datetime import datetime, timezone
@@ -15,6 +16,9 @@ from sqlalchemy import Connection, DateTime, Engine, create_engine, event, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import DeclarativeBase, Session, sessionmaker
 from sqlalchemy.types import TypeDecorator
+
+log = logging.getLogger("airloc.db")
+
 
 class UTCDateTime(TypeDecorator):
     """Timezone-aware UTC datetimes on every backend (SQLite keeps no zone: store naive UTC)."""
@@ -44,8 +48,16 @@ class Busy(RuntimeError):
 READ, WRITE = "read", "write"
 
 
+# Pages of WAL after which a commit checkpoints the log into the database file itself (SQLite's
+# own rule, its default 1000). A server checkpoints in a thread of its own (`Checkpointer`) and
+# keeps this only as a backstop: the committing thread holds the write slot while it copies and
+# fsyncs, and those fsyncs took 35-335 ms here, stopping every other write meanwhile.
+AUTOCHECKPOINT_PAGES = 1000
+BACKSTOP_PAGES = 20000          # ~80 MB of log
+
+
 def make_engine(url: str, mode: str = WRITE, pool_size: int = 8, busy_timeout_s: float = 5.0,
-                synchronous: str = "NORMAL") -> Engine:
+                synchronous: str = "NORMAL", autocheckpoint_pages: int = AUTOCHECKPOINT_PAGES) -> Engine:
     """An engine for one kind of transaction. On SQLite a read transaction is a plain (deferred)
     BEGIN: in WAL mode it never takes the write lock and never waits for a writer. A write
     transaction is BEGIN IMMEDIATE: it takes the write lock before its first read, so a
@@ -68,6 +80,7 @@ def make_engine(url: str, mode: str = WRITE, pool_size: int = 8, busy_timeout_s:
         cur.execute(f"PRAGMA synchronous={synchronous}")   # see Settings.sqlite_synchronous
         cur.execute("PRAGMA foreign_keys=ON")
         cur.execute(f"PRAGMA busy_timeout={int(busy_timeout_s * 1000)}")
+        cur.execute(f"PRAGMA wal_autocheckpoint={int(autocheckpoint_pages)}")
         cur.close()
 
     begin = "BEGIN IMMEDIATE" if mode == WRITE else "BEGIN"
@@ -97,12 +110,14 @@ class Database:
     """
 
     def __init__(self, url: str, pool_size: int = 40, write_wait_s: float = 10.0, busy_timeout_s: float = 5.0,
-                 synchronous: str = "NORMAL"):
+                 synchronous: str = "NORMAL", background_checkpoint: bool = False):
         self.url = url
         self.is_sqlite = make_url(url).get_backend_name() == "sqlite"
         self.write_wait_s = write_wait_s
         if self.is_sqlite:
-            self.write_engine = make_engine(url, WRITE, 4, busy_timeout_s, synchronous)
+            # With `background_checkpoint` the owner runs a `Checkpointer` (the server does).
+            pages = BACKSTOP_PAGES if background_checkpoint else AUTOCHECKPOINT_PAGES
+            self.write_engine = make_engine(url, WRITE, 4, busy_timeout_s, synchronous, pages)
             self.read_engine = make_engine(url, READ, pool_size, busy_timeout_s, synchronous)
         else:
             self.write_engine = self.read_engine = make_engine(url, WRITE, pool_size)
@@ -156,6 +171,55 @@ class Database:
         self.write_engine.dispose()
         if self.read_engine is not self.write_engine:
             self.read_engine.dispose()
+
+
+class Checkpointer:
+    """Copies SQLite's write-ahead log into the database file every `every_s`, in a thread of its
+    own, so that no request's commit does it (see AUTOCHECKPOINT_PAGES). PASSIVE: it never waits
+    for a reader or a writer, and they never wait for it; what it cannot copy yet it copies the
+    next time. Several processes on one file may each run one (a busy checkpoint is skipped).
+    Nothing to do on PostgreSQL."""
+
+    def __init__(self, database: Database, every_s: float = 1.0):
+        self.database, self.every_s = database, every_s
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.runs = 0
+
+    def start(self) -> None:
+        if self.database.is_sqlite and self._thread is None:
+            self._thread = threading.Thread(target=self._loop, name="sqlite-checkpoint", daemon=True)
+            self._thread.start()
+
+    def checkpoint(self) -> tuple[int, int, int]:
+        """One PASSIVE checkpoint now: (busy, frames in the log, frames copied), as SQLite says."""
+        raw = self.database.read_engine.raw_connection()      # autocommit: no BEGIN around it
+        try:
+            cur = raw.cursor()
+            row = cur.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
+            cur.close()
+        finally:
+            raw.close()
+        self.runs += 1
+        return tuple(row)
+
+    def _loop(self) -> None:
+        failing = False
+        while not self._stop.wait(self.every_s):
+            try:
+                self.checkpoint()
+                failing = False
+            except Exception as e:      # noqa: BLE001 - the backstop still checkpoints; said once per spell
+                if not failing:
+                    log.warning("WAL checkpoint failed (%s: %s); retrying every %g s, and commits still "
+                                "checkpoint past %d pages", type(e).__name__, e, self.every_s, BACKSTOP_PAGES)
+                failing = True
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(10)
+            self._thread = None
 
 
 def _no_flush(session: Session, _ctx, _instances) -> None:

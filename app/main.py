@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import gc
 import hashlib
 import logging
 from contextlib import asynccontextmanager
@@ -20,7 +21,7 @@ from sqlalchemy.exc import OperationalError
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from app.db import Busy, Database
+from app.db import Busy, Checkpointer, Database
 from app.deps import Services
 from app.errors import ApiError
 from app.middleware import BodyLimit, SecurityHeaders
@@ -91,7 +92,18 @@ def prepare(settings: Settings, clock: Callable[[], datetime] = utcnow) -> dict[
 
 def app_from_environment() -> FastAPI:
     """One worker's app (`airloc serve --workers N`): settings from AIRLOC_* variables."""
-    return create_app(Settings())
+    app = create_app(Settings())
+    settle_heap()
+    return app
+
+
+def settle_heap() -> None:
+    """For a server process, once its app is built. Everything loaded by then (modules, torch,
+    the studies, the agents) lives as long as the process: moved out of the collector's view, so
+    its full passes no longer walk all of it. They took ~170 ms every ~20 s under a study's load,
+    stopping every request meanwhile; after this, under 10 ms (docs/study.md, "Load")."""
+    gc.collect()
+    gc.freeze()
 
 
 def _set_up(database: Database, studies: dict[str, LoadedStudy], settings: Settings,
@@ -124,7 +136,8 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
     settings = settings or Settings()
     studies = studies if studies is not None else load_studies(settings)
     database = Database(settings.database_url, pool_size=settings.threads, write_wait_s=settings.write_wait_s,
-                        synchronous=settings.sqlite_synchronous)
+                        synchronous=settings.sqlite_synchronous, background_checkpoint=True)
+    checkpointer = Checkpointer(database)
     credentials = _set_up(database, studies, settings, clock, sweep_now=True)
     # The agents' games are jobs in the database; this process plays them in a thread unless
     # told not to (then `airloc worker` processes do). The thread starts with the server, or
@@ -149,6 +162,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
                     log.exception("sweep failed")
 
         task = asyncio.create_task(sweeper())
+        checkpointer.start()
         if worker is not None:
             worker.start()
         for s in studies.values():      # agents catch up on the games they have not played yet
@@ -161,6 +175,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
         task.cancel()
         if worker is not None:
             await run_in_threadpool(worker.stop)
+        await run_in_threadpool(checkpointer.stop)
         database.dispose()
 
     app = FastAPI(title="AiRLoc study", lifespan=lifespan, docs_url=None, redoc_url=None, openapi_url=None)

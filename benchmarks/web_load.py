@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import os
 import random
@@ -28,6 +29,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+import aiohttp
 import httpx
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -55,6 +57,8 @@ class Stats:
         self.moves_acked = 0
         self.participants_done = 0
         self.participants_stopped = 0
+        self.loop_lag: list[float] = []
+        self.trace: list[tuple[float, str, float]] = []      # (when, endpoint, latency) for --trace
 
     def error(self, what: str) -> None:
         self.errors[what] += 1
@@ -62,16 +66,32 @@ class Stats:
             self.error_samples.append(what)
 
 
-async def call(c: httpx.AsyncClient, st: Stats, method: str, path: str, ok=(200, 204, 303), **kw):
+class Reply:
+    """What a participant's request got back (status and body, read in full)."""
+
+    def __init__(self, status_code: int, body: bytes):
+        self.status_code, self.body = status_code, body
+
+    @property
+    def text(self) -> str:
+        return self.body.decode("utf-8", "replace")
+
+    def json(self):
+        return json.loads(self.body)
+
+
+async def call(c: aiohttp.ClientSession, st: Stats, method: str, path: str, ok=(200, 204, 303), **kw):
     name = endpoint(method, path)
     t0 = time.perf_counter()
     try:
-        r = await c.request(method, path, **kw)
-    except httpx.HTTPError as e:
+        async with c.request(method, path, allow_redirects=False, **kw) as resp:
+            r = Reply(resp.status, await resp.read())
+    except (aiohttp.ClientError, asyncio.TimeoutError) as e:
         st.lat[name].append(time.perf_counter() - t0)
         st.error(f"{name}: {type(e).__name__}")
         return None
     st.lat[name].append(time.perf_counter() - t0)
+    st.trace.append((t0, name, st.lat[name][-1]))
     if r.status_code not in ok:
         st.error(f"{name}: {r.status_code} {r.text[:120]}")
         return None
@@ -108,7 +128,12 @@ async def participant(base: str, i: int, st: Stats, args, start_at: float, deadl
     rng = random.Random(i)
     await asyncio.sleep(max(0.0, start_at - time.monotonic()))
     pace = None if args.flat_out else tuple(args.pace)
-    async with httpx.AsyncClient(base_url=base, timeout=args.timeout_s, follow_redirects=False) as c:
+    # One session per participant: its own connection and cookie jar, as one browser. aiohttp,
+    # not httpx: on the same 2 cores the generator's own CPU and collector pauses are part of
+    # every latency it times. At 200 paced, httpx took 75 s of CPU and paused 55-115 ms every
+    # ~9 s to collect its cycles; aiohttp 22 s and no full collection during the run.
+    async with aiohttp.ClientSession(base_url=base, timeout=aiohttp.ClientTimeout(total=args.timeout_s),
+                                     cookie_jar=aiohttp.CookieJar(unsafe=True)) as c:
         who = f"load-{i:04d}"
         if await call(c, st, "GET", f"/s/{STUDY}?participant={who}", ok=(200,)) is None:
             return
@@ -203,8 +228,18 @@ async def run(args, base: str) -> tuple[Stats, float]:
     deadline = t0 + args.max_s
     tasks = [participant(base, i, st, args, t0 + args.arrival_s * i / max(1, args.participants - 1), deadline)
              for i in range(args.participants)]
+    lag = asyncio.ensure_future(loop_lag(st))
     await asyncio.gather(*tasks)
+    lag.cancel()
     return st, time.monotonic() - t0
+
+
+async def loop_lag(st: Stats) -> None:
+    """How late this generator's own event loop wakes up: a latency it adds to every request it times."""
+    while True:
+        t = time.perf_counter()
+        await asyncio.sleep(0.01)
+        st.loop_lag.append(time.perf_counter() - t - 0.01)
 
 
 def main() -> None:
@@ -220,6 +255,7 @@ def main() -> None:
     ap.add_argument("--url", help="an already running server on this machine (then --db names its database)")
     ap.add_argument("--max-s", type=float, default=600.0, help="hard bound on the whole run")
     ap.add_argument("--timeout-s", type=float, default=30.0, help="per request")
+    ap.add_argument("--trace", type=Path, metavar="TSV", help="write every request (start s, endpoint, ms) here")
     args = ap.parse_args()
     if args.participants > 2000:
         ap.error("at most 2000 participants")
@@ -239,6 +275,8 @@ def main() -> None:
         servers = [p.pid for p in (proc, worker) if p is not None]
         cpu_before, own_before = tree_cpu_s(servers), time.process_time()
         try:
+            gc.collect()
+            gc.freeze()         # as the server does: full collections then skip what was imported
             st, wall = asyncio.run(run(args, base))
             load_after = os.getloadavg()
             server_cpu = tree_cpu_s(servers) - cpu_before
@@ -281,6 +319,8 @@ def main() -> None:
         "server_cpu_ms_per_request": round(1000 * server_cpu / max(1, sum(len(v) for v in st.lat.values())), 2)
         if servers else None,
         "load_generator_cpu_s": round(client_cpu, 1),      # this script's own CPU (same machine)
+        "load_generator_loop_lag_ms": {"p50": pct(st.loop_lag, 0.5), "p99": pct(st.loop_lag, 0.99),
+                                       "max": round(max(st.loop_lag, default=0) * 1000, 1)},
         "researcher_page_after_ms": researcher_ms,
         "sigterm_stopped_server": all(stopped) if stopped else None,
         "loadavg_before": [round(x, 2) for x in load_before], "loadavg_after": [round(x, 2) for x in load_after],
@@ -288,6 +328,9 @@ def main() -> None:
     }
     if out["errors"] and server_log:
         out["server_log_tail"] = server_log
+    if args.trace:
+        t0 = min((t for t, _, _ in st.trace), default=0.0)
+        args.trace.write_text(f"# t0 {time.time() - time.perf_counter() + t0:.3f}\n" + "".join(f"{t - t0:.3f}\t{name}\t{ms * 1000:.1f}\n" for t, name, ms in st.trace))
     print(json.dumps(out, indent=1))
 
 

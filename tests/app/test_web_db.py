@@ -8,6 +8,7 @@ from __future__ import annotations
 import shutil
 import sqlite3
 import threading
+import time
 import tomllib
 from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime, timezone
@@ -333,3 +334,37 @@ def test_agent_trajectory_shares_the_tables_and_round_trips(tmp_path):
                                                                             {"checkpoint": "agent-rgb"})
         with pytest.raises(ValueError, match="only finished"):
             store_trajectory(db, Trajectory("x", "agent", game, outcome="unfinished"), NOW)
+
+
+def test_a_server_database_checkpoints_in_its_own_thread_not_in_commits(tmp_path):
+    """The server's commits leave the write-ahead log to the Checkpointer (a commit that
+    checkpoints holds the write slot through its fsyncs), which copies all of it, PASSIVE."""
+    from app.db import AUTOCHECKPOINT_PAGES, Checkpointer
+
+    def pages_after_writes(background: bool, name: str) -> tuple[Database, int]:
+        database = Database(f"sqlite:///{tmp_path / name}", pool_size=2, background_checkpoint=background)
+        with database.write() as db:
+            db.execute(text("CREATE TABLE t (x BLOB)"))
+        for _ in range(3 * AUTOCHECKPOINT_PAGES // 8):    # ~8 pages of log per commit
+            with database.write() as db:
+                db.execute(text("INSERT INTO t VALUES (randomblob(30000))"))
+        return database, (tmp_path / f"{name}-wal").stat().st_size // 4096
+
+    own, own_pages = pages_after_writes(False, "own.sqlite")
+    server, server_pages = pages_after_writes(True, "server.sqlite")
+    assert own_pages < 1.2 * AUTOCHECKPOINT_PAGES          # SQLite's rule restarted the log
+    assert server_pages > 2 * AUTOCHECKPOINT_PAGES         # nobody did: the commits left it
+    checkpointer = Checkpointer(server, every_s=0.05)
+    checkpointer.start()
+    try:
+        deadline = time.monotonic() + 10
+        while checkpointer.runs < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        busy, frames, copied = checkpointer.checkpoint()
+        assert (busy, copied) == (0, frames) and frames > 2 * AUTOCHECKPOINT_PAGES   # all of it copied
+    finally:
+        checkpointer.stop()
+    assert not any(t.name == "sqlite-checkpoint" for t in threading.enumerate())
+    with server.read() as db:
+        assert db.execute(text("SELECT count(*) FROM t")).scalar() == 3 * AUTOCHECKPOINT_PAGES // 8
+    own.dispose(), server.dispose()
