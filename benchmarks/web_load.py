@@ -4,7 +4,8 @@ page), as a browser would (each move followed by the new patch image), paced lik
 flat out. Prints JSON: per-endpoint p50/p95/p99, errors, moves acknowledged vs stored, load.
 
     python benchmarks/web_load.py [--participants 200] [--arrival-s 10] [--pace 0.5 2.0 | --flat-out]
-                                  [--games 12] [--db URL] [--workers N] [--agent-worker] [--max-s 600]
+                                  [--games 12] [--db URL | --postgres] [--workers N] [--agent-worker]
+                                  [--max-s 600] [--trace TSV]
 
 It starts `airloc serve` itself (on 127.0.0.1 only, a temporary database and a small generated
 dataset) unless --url names a server already running on this machine. Bounded: every
@@ -194,7 +195,8 @@ def start_server(args, tmp: Path) -> tuple[subprocess.Popen, str, str]:
 
 
 def tree_cpu_s(pids: list[int]) -> float:
-    """CPU seconds (user + system) used so far by these processes and their children (Linux /proc)."""
+    """CPU seconds (user + system) used so far by these processes and their descendants, those
+    still running and those that ended and were waited for (Linux /proc)."""
     tick = os.sysconf("SC_CLK_TCK")
     stats = {}
     for d in Path("/proc").iterdir():
@@ -203,7 +205,8 @@ def tree_cpu_s(pids: list[int]) -> float:
                 f = (d / "stat").read_text().rsplit(")", 1)[1].split()
             except OSError:
                 continue
-            stats[int(d.name)] = (int(f[1]), (int(f[11]) + int(f[12])) / tick)     # ppid, utime + stime
+            # ppid; utime + stime + cutime + cstime (the last two: children already waited for)
+            stats[int(d.name)] = (int(f[1]), (int(f[11]) + int(f[12]) + int(f[13]) + int(f[14])) / tick)
     keep, total = set(pids), 0.0
     for pid, (ppid, _) in sorted(stats.items()):
         if ppid in keep:
@@ -250,6 +253,9 @@ def main() -> None:
     ap.add_argument("--flat-out", action="store_true", help="no pause between moves")
     ap.add_argument("--games", type=int, default=12, help="scored games per participant")
     ap.add_argument("--db", help="database URL for the server (default: a temporary SQLite file)")
+    ap.add_argument("--postgres", action="store_true",
+                    help="a throwaway PostgreSQL cluster for the server (tests/pgtest.py: initdb in a temporary "
+                         "folder, fsync off), stopped at the end")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--agent-worker", action="store_true", help="agents in a separate `airloc worker`")
     ap.add_argument("--url", help="an already running server on this machine (then --db names its database)")
@@ -262,6 +268,16 @@ def main() -> None:
     if args.url and not re.match(r"^https?://(127\.\d+\.\d+\.\d+|localhost|\[::1\])(:\d+)?$", args.url):
         ap.error("--url must be a server on this machine (127.0.0.0/8, localhost or [::1])")
 
+    if args.postgres:
+        if args.db or args.url:
+            ap.error("--postgres starts its own database: not with --db or --url")
+        sys.path.insert(0, str(ROOT / "tests"))
+        import pgtest
+
+        args.db = pgtest.new_postgres_database()
+        postmaster = int((pgtest._cluster["data"] / "postmaster.pid").read_text().split()[0])
+    else:
+        postmaster = None
     with tempfile.TemporaryDirectory() as tmp:
         proc = worker = None
         if args.url:
@@ -274,12 +290,14 @@ def main() -> None:
         load_before = os.getloadavg()
         servers = [p.pid for p in (proc, worker) if p is not None]
         cpu_before, own_before = tree_cpu_s(servers), time.process_time()
+        db_before = tree_cpu_s([postmaster]) if postmaster else None
         try:
             gc.collect()
             gc.freeze()         # as the server does: full collections then skip what was imported
             st, wall = asyncio.run(run(args, base))
             load_after = os.getloadavg()
             server_cpu = tree_cpu_s(servers) - cpu_before
+            db_cpu = tree_cpu_s([postmaster]) - db_before if postmaster else None
             client_cpu = time.process_time() - own_before
             t = time.perf_counter()
             try:        # is the server still answering once the participants have gone?
@@ -318,6 +336,7 @@ def main() -> None:
         "server_cpu_s": round(server_cpu, 1) if servers else None,
         "server_cpu_ms_per_request": round(1000 * server_cpu / max(1, sum(len(v) for v in st.lat.values())), 2)
         if servers else None,
+        "database_cpu_s": round(db_cpu, 1) if db_cpu is not None else None,    # --postgres: the cluster's
         "load_generator_cpu_s": round(client_cpu, 1),      # this script's own CPU (same machine)
         "load_generator_loop_lag_ms": {"p50": pct(st.loop_lag, 0.5), "p99": pct(st.loop_lag, 0.99),
                                        "max": round(max(st.loop_lag, default=0) * 1000, 1)},
