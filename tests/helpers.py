@@ -67,9 +67,13 @@ instructions = """Find the goal.
 
 
 def build_test_dataset(root: Path, sizes: tuple[tuple[int, int], ...] = ((1020, 510), (520, 510), (520, 510)),
-                       fractions: tuple[float, float, float] = (0.34, 0.33, 0.33), seed: int = 0):
+                       fractions: tuple[float, float, float] = (0.34, 0.33, 0.33), seed: int = 0,
+                       grid: int = 5):
     """A small prepared dataset of random images (one source image per split by default):
-    sizes are (width, height) of the source images, each 500 px of which makes one area."""
+    sizes are (width, height) of the source images, each 500 px of which makes one area.
+    `grid` n > 5: an n x n grid at the same ground scale as the 5x5 default (areas of 100*n source
+    px, prepared to n*48 + (n-1)*4 px: 700 -> 360 px for 7x7), so the sizes must be at least
+    100*n px."""
     import numpy as np
     from PIL import Image
 
@@ -84,7 +88,11 @@ def build_test_dataset(root: Path, sizes: tuple[tuple[int, int], ...] = ((1020, 
         Image.fromarray(rng.integers(20, 235, (h, w, 3), dtype=np.uint8)).save(src / f"img{i}.png")
     sources, info = importers.folder(src)
     out = Path(root) / "prepared"
-    build_dataset(out, "testdata", sources, info, ImportOptions(fractions=fractions), progress=False)
+    opt = ImportOptions(fractions=fractions)
+    if grid != 5:
+        opt = ImportOptions(fractions=fractions, world=100.0 * grid, area_px=grid * 48 + (grid - 1) * 4,
+                            grid_rows=grid, grid_cols=grid)
+    build_dataset(out, "testdata", sources, info, opt, progress=False)
     return PreparedDataset.open(out)
 
 

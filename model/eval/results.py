@@ -15,8 +15,13 @@ repository root for the pages here): its `dense.json` (a `--protocol dense` fold
     play         eval.json: argmax beside sampled play (the agents evaluated both ways)
     main         eval.json: the full fixed-list table
     pairs        dense.json: every agent against `reference` (the dense report's paired table)
+    seeds        dense.json: the members of `group=` (an agent's training seeds), their mean ± sd and
+                 median, each one's dense difference against `reference`
+    grids        dense.json of several folders, DIR = DIR1,DIR2,...: one row per folder (one grid
+                 each), `group=`'s mean ± sd and median against `reference`, `agents=` beside them
 
-`agents=` picks and orders the rows (default: all), `T=` one move budget. Everything outside the
+`agents=` picks and orders the rows (default: all; for `grids`, the extra columns), `T=` one move
+budget, `group=` a `--group` row of the report. Everything outside the
 blocks is left as it is. `--check` changes nothing and fails when a page is not what its
 outputs give (the page's numbers are then not the folder's).
 """
@@ -32,7 +37,7 @@ from model.eval import tables
 
 BLOCK = re.compile(r"(?P<open><!-- airloc results: (?P<spec>.*?) -->\n)(?P<body>.*?)"
                    r"(?P<close><!-- /airloc results -->)", re.S)
-KINDS = ("summary", "difficulty", "play", "main", "pairs")
+KINDS = ("summary", "difficulty", "play", "main", "pairs", "seeds", "grids")
 
 
 def _load(folder: Path, want: str) -> dict:
@@ -49,8 +54,9 @@ def parse_spec(spec: str) -> tuple[str, Path, dict[str, str]]:
     opts = {}
     for w in words[2:]:
         k, sep, v = w.partition("=")
-        if not sep or k not in ("agents", "T", "reference"):
-            raise ValueError(f"results block {spec!r}: unknown option {w!r} (agents=A,B,... T=N reference=NAME)")
+        if not sep or k not in ("agents", "T", "reference", "group"):
+            raise ValueError(f"results block {spec!r}: unknown option {w!r} "
+                             f"(agents=A,B,... T=N reference=NAME group=NAME)")
         opts[k] = v
     return words[0], Path(words[1]), opts
 
@@ -58,11 +64,21 @@ def parse_spec(spec: str) -> tuple[str, Path, dict[str, str]]:
 def render_block(spec: str, root: Path = Path(".")) -> str:
     """The Markdown table one block's spec stands for."""
     kind, folder, o = parse_spec(spec)
-    folder = folder if folder.is_absolute() else root / folder
     agents = [a for a in o["agents"].split(",") if a] if "agents" in o else None
     T = int(o["T"]) if "T" in o else None
+    if kind in ("seeds", "grids") and "group" not in o:
+        raise ValueError(f"results block {spec!r}: {kind} needs group=NAME (a --group of the dense report)")
+    if kind == "grids":
+        if "reference" not in o:
+            raise ValueError(f"results block {spec!r}: grids needs reference=NAME")
+        folders = [Path(f) if Path(f).is_absolute() else root / f for f in str(folder).split(",") if f]
+        reps = [_load(f, "dense.json") for f in folders]
+        return "\n".join(tables.grids_table(reps, o["group"], o["reference"], agents)) + "\n"
+    folder = folder if folder.is_absolute() else root / folder
     dense = (folder / "dense.json").exists()
-    if kind == "summary":
+    if kind == "seeds":
+        lines = tables.dense_seeds_table(_load(folder, "dense.json"), o["group"], o.get("reference"), T)
+    elif kind == "summary":
         lines = tables.dense_summary_table(_load(folder, "dense.json"), o.get("reference"), agents, T)
     elif kind == "pairs":
         rep = _load(folder, "dense.json")

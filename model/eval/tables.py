@@ -275,3 +275,115 @@ def play_table(report: dict, agents: list[str] | None = None, T: int | None = No
     return _table(["Agent", "T", "Argmax success %", "95% CI", "Step ratio", "Steps", "Sampled seeds",
                    "Sampled success % ± sd over seeds", "95% CI (pooled games)", "Step ratio", "Steps"],
                   rows, ["l"] + ["r"] * 10)
+
+
+# -- training seeds and grids (`airloc results` kinds `seeds` and `grids`) ---------------------------------
+
+def _row(rep: dict, agent: str, T: int | None) -> dict:
+    rows = _pick(rep["results"], [agent], T)
+    if len(rows) != 1:
+        raise ValueError(f"{agent} has {len(rows)} rows in the report" + ("" if T is None else f" at T = {T}")
+                         + ": give T=")
+    return rows[0]
+
+
+def _pair(rep: dict, a: str, b: str, T: int) -> dict | None:
+    """The pair (a, b) at T, as a − b; None when the report does not pair them."""
+    for p in rep["pairs"]:
+        if p["T"] == T and {p["a"], p["b"]} == {a, b}:
+            return _oriented(p, a)
+    return None
+
+
+def _mean_sd(values: list[float], digits: int) -> str:
+    import statistics
+
+    if not values:
+        return DASH
+    sd = statistics.stdev(values) if len(values) > 1 else 0.0
+    return f"{statistics.fmean(values):.{digits}f} ± {sd:.{digits}f}"
+
+
+def _median_member(names: list[str], values: list[float]) -> str:
+    """The median of the members' values and which member(s) it is ("between" for an even count)."""
+    order = sorted(range(len(values)), key=lambda i: values[i])
+    n = len(order)
+    if n % 2:
+        v = values[order[n // 2]]
+        who = [names[i] for i in range(n) if f"{values[i]:.1f}" == f"{v:.1f}"]
+        return f"{v:.1f} ({' = '.join(who)})"
+    lo, hi = order[n // 2 - 1], order[n // 2]
+    return f"{(values[lo] + values[hi]) / 2:.1f} (between {names[lo]} and {names[hi]})"
+
+
+def _group_parts(rep: dict, group: str, T: int | None) -> tuple[dict, list[dict]]:
+    g = _row(rep, group, T)
+    if g["play"] != "group":
+        raise ValueError(f"{group} is not a --group row of the report")
+    return g, [_row(rep, m, g["T"]) for m in g["group"]["members"]]
+
+
+def _diff_cells(rep: dict, a: str, b: str | None, T: int) -> list[str]:
+    p = _pair(rep, a, b, T) if b else None
+    if p is None:
+        return [DASH, DASH]
+    return [f"{p['dense']['difference_pct'] + 0.0:+.1f}", _ci_pct(p["dense"]["ci95_source_images"], True)]
+
+
+def dense_seeds_table(rep: dict, group: str, reference: str | None = None, T: int | None = None) -> list[str]:
+    """A --group's members (an agent's training seeds) one per row, then their mean ± sd (sd over the
+    members; the dense interval is the group row's, the per-game mean over the members) and the
+    median member, on the fixed list and on the dense games; with `reference`, each one's paired
+    dense difference against it."""
+    g, members = _group_parts(rep, group, T)
+    T = g["T"]
+    names = [m["agent"] for m in members]
+    fixed = [m["fixed"]["summary"]["success_pct"] for m in members]
+    dense = [m["dense"]["success_pct"] for m in members]
+    rows = [[m["agent"], _f(m["fixed"]["summary"]["success_pct"], 1), _f(m["fixed"]["summary"]["step_ratio"], 2),
+             _f(m["dense"]["success_pct"], 1), _f(m["dense"]["step_ratio"], 2)]
+            + _diff_cells(rep, m["agent"], reference, T)
+            for m in members]
+    rows.append([f"**mean ± sd over the {len(members)}**", f"**{_mean_sd(fixed, 1)}**",
+                 _mean_sd([m["fixed"]["summary"]["step_ratio"] for m in members], 2),
+                 f"**{_mean_sd(dense, 1)}** ({_ci_pct(g['dense']['success_ci95_source_images'])})",
+                 _mean_sd([m["dense"]["step_ratio"] for m in members], 2)] + _diff_cells(rep, group, reference, T))
+    rows.append(["median", _median_member(names, fixed), "", _median_member(names, dense), "", "", ""])
+    ref = reference or "reference"
+    return _table([f"{group} (T = {T})", "Fixed success %", "Fixed step ratio",
+                   "Dense success % (95% CI, source images)", "Dense step ratio", f"Dense − {ref} (pp)",
+                   "95% CI (source images)"], rows, ["l"] + ["r"] * 6)
+
+
+def grids_table(reps: list[dict], group: str, reference: str, agents: list[str] | None = None) -> list[str]:
+    """One row per dense report (one grid each, at its own T): the group's mean ± sd and median
+    member, the reference agent, the paired dense difference group − reference, and other agents'
+    fixed / dense success ("not run" where a report lacks one)."""
+    agents = agents or []
+    rows = []
+    for rep in reps:
+        g, members = _group_parts(rep, group, None)
+        T, cfg = g["T"], rep["config"]
+        n = max(int(k) for k in g["dense"]["summary"]["by_difficulty"]) + 1
+        names = [m["agent"] for m in members]
+        fixed = [m["fixed"]["summary"]["success_pct"] for m in members]
+        dense = [m["dense"]["success_pct"] for m in members]
+        r = _row(rep, reference, T)
+        others = []
+        for a in agents:
+            o = [x for x in rep["results"] if x["agent"] == a and x["T"] == T]
+            others.append(f"{_f(o[0]['fixed']['summary']['success_pct'], 1)} / {_f(o[0]['dense']['success_pct'], 1)}"
+                          if o else "not run")
+        rows.append([f"{n} x {n}", str(T), f"{cfg['areas']} ({cfg['source_images']})",
+                     f"{cfg['fixed_games_per_run']} / {cfg['games_per_run'][str(T)]}",
+                     _mean_sd(fixed, 1), _median_member(names, fixed),
+                     f"{_mean_sd(dense, 1)} ({_ci_pct(g['dense']['success_ci95_source_images'])})",
+                     _median_member(names, dense), _f(g["dense"]["step_ratio"], 2),
+                     _f(r["fixed"]["summary"]["success_pct"], 1),
+                     f"{_f(r['dense']['success_pct'], 1)} ({_ci_pct(r['dense']['success_ci95_source_images'])})",
+                     _f(r["dense"]["step_ratio"], 2)] + _diff_cells(rep, group, reference, T) + others)
+    return _table(["Grid", "T", "Test areas (source images)", "Fixed / dense games", f"{group}: fixed % (mean ± sd)",
+                   "median seed, fixed", "dense % (95% CI)", "median seed, dense", "dense step ratio",
+                   f"{reference}: fixed %", "dense % (95% CI)", "dense step ratio",
+                   f"Dense: {group} − {reference} (pp)", "95% CI (source images)"]
+                  + [f"{a}: fixed / dense %" for a in agents], rows, ["l"] + ["r"] * (13 + len(agents)))

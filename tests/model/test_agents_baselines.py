@@ -245,3 +245,21 @@ def test_all_dir_expands_to_every_offered_agent(ckpts):
                      "airloc-original-rgb", "privileged-airloc-original-rgb"]
     with pytest.raises(FileNotFoundError, match="no folder"):
         expand([f"all:{ckpts['root']}/nowhere"])
+
+
+def test_global_refuses_a_grid_it_was_not_trained_for():
+    """Its classes are its own grid's offsets (80 for 5x5): on a 7x7 game it would play, silently
+    wrong (no offsets of 5 or 6, an "inside" mask of the wrong grid), so it refuses instead."""
+    from model.agents.base import GameContext
+    from model.agents.global_agent import GlobalAgent
+    from model.paths import PROJECT_ROOT
+
+    agent = GlobalAgent.from_checkpoint(PROJECT_ROOT / "checkpoints" / "dubai" / "global.pt")
+    assert (agent.cfg.grid_rows, agent.cfg.grid_cols) == (5, 5)
+    big = Grid(7, 7, 48, 4, 360)
+    area = np.random.default_rng(0).random((3, 360, 360), dtype=np.float32)
+    game = GameSpec("h", "a", (0, 0), (6, 6), 14)
+    with pytest.raises(ValueError, match="5x5 grid .* cannot play a 7x7 grid"):
+        play(agent, GameContext(area, big, (0, 0), (6, 6), 14), game)
+    traj = play(agent, fake_ctx(), GameSpec("h", "a", (0, 0), (4, 4)))   # its own grid: plays
+    assert len(traj.steps) == 1

@@ -119,3 +119,53 @@ def test_demo_study_agents_build_and_play(default_dataset):
     for spec in study.agents.compare:
         s = summarize(play_unit(build(spec), default_dataset, [game], ARGMAX))
         assert s.games == 1
+
+
+GRIDS_RESULTS = PROJECT_ROOT / "docs" / "results" / "grids.md"
+# n: (source px per area, a float as the CLI gives it: the hash covers it; prepared px; T), docs/results/grids.md
+GRIDS = {7: (700.0, 360, 14), 9: (900.0, 464, 18)}
+
+
+@pytest.fixture(scope="module")
+def dubai_grids(tmp_path_factory):
+    """The shared Dubai images imported as 7x7 and 9x9 grids at the 5x5 import's ground scale."""
+    from conftest import DUBAI, need
+    from model.data import importers
+    from model.data.dataset import PreparedDataset
+    from model.data.prepare import ImportOptions, build_dataset
+
+    sources, info = importers.dubai(need(DUBAI))
+    out = {}
+    for n, (world, px, _) in GRIDS.items():
+        path = tmp_path_factory.mktemp("grids") / f"dubai-{n}x{n}"
+        build_dataset(path, f"dubai-{n}x{n}", sources, info,
+                      ImportOptions(world=world, area_px=px, grid_rows=n, grid_cols=n), progress=False)
+        out[n] = PreparedDataset.open(path)
+    return out
+
+
+def _grids_row(n: int, agent: str) -> list[str]:
+    """The agent's row in the grids page's summary table for the n x n folder."""
+    block = GRIDS_RESULTS.read_text().split(f"<!-- airloc results: summary runs/eval/grids-{n}x{n}-")[1]
+    for line in block.split("<!-- /airloc results -->")[0].splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if cells[:2] == [agent, "argmax"]:
+            return cells
+    raise AssertionError(f"{agent} has no argmax row in the {n}x{n} summary of {GRIDS_RESULTS}")
+
+
+@pytest.mark.parametrize("n", sorted(GRIDS))
+@pytest.mark.parametrize("spec, name", [
+    ("airloc:checkpoints/dubai/airloc.pt", "airloc"),
+    ("privileged-local:checkpoints/dubai/embedder.pt", "privileged-local"),
+])
+def test_published_grid_numbers_reproduce(dubai_grids, n, spec, name):
+    """The larger-grid page's fixed-list numbers are what the committed 5x5 files give on the
+    7x7 and 9x9 imports (zero-shot; argmax play is deterministic)."""
+    ds = dubai_grids[n]
+    assert f"`{ds.hash[:16]}`" in GRIDS_RESULTS.read_text()
+    T = GRIDS[n][2]
+    s = summarize(play_unit(build(spec), ds, ds.games("test", T), ARGMAX))
+    row = _grids_row(n, name)
+    assert row[2] == str(T) and s.games == len(ds.games("test", T))
+    assert f"{s.success_pct:.1f}" == row[3] and f"{s.step_ratio:.2f}" == row[5]

@@ -104,3 +104,75 @@ def test_bad_blocks_are_refused(folders, tmp_path, capsys):
     assert main(["results", str(page)]) == 2 and "not found" in capsys.readouterr().err
     page.write_text("no blocks\n")
     assert main(["results", str(page)]) == 2
+
+
+@pytest.fixture(scope="module")
+def grid_folders(tmp_path_factory):
+    """Dense folders on a 5x5 and a 7x7 tiny dataset (the 7x7 at the same ground scale: 700 px areas
+    prepared to 360 px), each with two untrained AiRLoc 'seeds' grouped, and Privileged Local."""
+    from model.data import importers
+    from model.data.prepare import ImportOptions, build_dataset
+
+    root = tmp_path_factory.mktemp("grids")
+    src = root / "imgs"
+    src.mkdir()
+    for i in range(4):
+        pixels = np.random.default_rng(i).integers(20, 235, (705, 710, 3), dtype=np.uint8)
+        Image.fromarray(pixels).save(src / f"img{i}.png")
+    sources, info = importers.folder(src)
+    ds5, ds7 = root / "small5", root / "small7"
+    build_dataset(ds5, "small5", sources, info, ImportOptions(fractions=(0.25, 0.25, 0.5)), progress=False)
+    build_dataset(ds7, "small7", sources, info, ImportOptions(world=700, area_px=360, grid_rows=7, grid_cols=7,
+                                                               fractions=(0.25, 0.25, 0.5)), progress=False)
+    emb = checkpoint.save(root / "embedder.pt", "embedder", EmbedderConfig(), PairEmbedder().state_dict())
+    seeds = []
+    for k in range(2):
+        torch.manual_seed(k)
+        seeds.append(checkpoint.save(root / f"airloc-s{k}.pt", "agent", AgentConfig(), AirLocPolicy().state_dict()))
+    out = []
+    for ds, T in ((ds5, 10), (ds7, 14)):
+        d = root / f"dense-{ds.name}"
+        assert main(["eval", str(ds), "--protocol", "dense", "--pairs-per-difficulty", "1", "--T", str(T),
+                     "--out", str(d), "--quiet", "--resamples", "50", "--group", "ag=airloc-s0,airloc-s1",
+                     "--agents", f"airloc:{seeds[0]}", f"airloc:{seeds[1]}", f"privileged-local:{emb}",
+                     "privileged-random"]) == 0
+        out.append(d)
+    return out
+
+
+def test_seeds_and_grids_blocks(grid_folders, tmp_path, capsys):
+    d5, d7 = grid_folders
+    page = tmp_path / "grids.md"
+    page.write_text(f"<!-- airloc results: seeds {d7} group=ag reference=privileged-local -->\n"
+                    f"<!-- /airloc results -->\n"
+                    f"<!-- airloc results: grids {d5},{d7} group=ag reference=privileged-local "
+                    f"agents=privileged-random,global -->\n<!-- /airloc results -->\n"
+                    f"<!-- airloc results: difficulty {d7} -->\n<!-- /airloc results -->\n")
+    assert main(["results", str(page)]) == 0
+    text = page.read_text()
+    rep5, rep7 = (json.loads((d / "dense.json").read_text()) for d in (d5, d7))
+    rows7 = {r["agent"]: r for r in rep7["results"]}
+    seeds = text.split("reference=privileged-local -->\n")[1].split("<!--")[0].splitlines()
+    assert seeds[0].startswith("| ag (T = 14) |")
+    assert [line.split(" | ")[0] for line in seeds[2:]] == ["| airloc-s0", "| airloc-s1", "| **mean ± sd over the 2**",
+                                                            "| median"]
+    a, b = (rows7[n]["fixed"]["summary"]["success_pct"] for n in ("airloc-s0", "airloc-s1"))
+    assert f"**{(a + b) / 2:.1f} ± " in seeds[4]
+    assert f"{(a + b) / 2:.1f} (between " in seeds[5]
+    pair = next(p for p in rep7["pairs"] if {p["a"], p["b"]} == {"ag", "privileged-local"})
+    sign = 1 if pair["a"] == "ag" else -1
+    assert f"| {sign * pair['dense']['difference_pct'] + 0.0:+.1f} |" in seeds[4]
+    grid = text.split("agents=privileged-random,global -->\n")[1].split("<!--")[0].splitlines()
+    assert [line.split(" | ")[:2] for line in grid[2:]] == [["| 5 x 5", "10"], ["| 7 x 7", "14"]]
+    assert grid[3].endswith("| not run |")                   # no Global on the 7x7 grid
+    assert f"| {rep7['config']['fixed_games_per_run']} / {rep7['config']['games_per_run']['14']} |" in grid[3]
+    assert f"| {rows7['privileged-local']['fixed']['summary']['success_pct']:.1f} |" in grid[3]
+    diff = text.split(f"difficulty {d7} -->\n")[1].split("<!--")[0].splitlines()
+    assert "fixed d = 6" in diff[0] and "dense d = 6" in diff[0]   # difficulties 1..6 on 7x7
+    assert render_page(text)[0] == text
+    capsys.readouterr()
+    assert main(["results", str(page), "--check"]) == 0
+    page.write_text(f"<!-- airloc results: seeds {d7} -->\n<!-- /airloc results -->\n")
+    assert main(["results", str(page)]) == 2 and "needs group=NAME" in capsys.readouterr().err
+    page.write_text(f"<!-- airloc results: seeds {d7} group=privileged-local -->\n<!-- /airloc results -->\n")
+    assert main(["results", str(page)]) == 2 and "not a --group row" in capsys.readouterr().err
