@@ -114,15 +114,37 @@ def wander(start, goal, rows: int, cols: int, max_moves: int, off: int = 5) -> l
     return best
 
 
+@pytest.fixture(scope="module")
+def server7(tmp_path_factory):
+    """A study on a 7 x 7 grid (T = 14): one 700 px area per split, prepared to 360 px."""
+    tmp = tmp_path_factory.mktemp("layout7")
+    ds = build_test_dataset(tmp / "data", sizes=((710, 705),) * 3, grid=7)
+    f = tmp / "study.toml"
+    f.write_text(study_toml(ds.path, per_difficulty={2: 1, 6: 1}).replace(
+        "time_limit_s = 60", "time_limit_s = 60\nmax_moves = 14"))
+    app = create_app(Settings(database_url=db_url(tmp), studies=[f]))
+    with running_server(app) as url:
+        yield url, app
+
+
 @pytest.mark.parametrize("width,height,touch", VIEWPORTS, ids=[f"{w}x{h}" for w, h, _ in VIEWPORTS])
 def test_game_fits_the_window(server, browser, width, height, touch):
-    url, app = server
+    play_and_check(*server, browser, width, height, touch, f"layout-{width}x{height}")
+
+
+@pytest.mark.parametrize("width,height,touch", [VIEWPORTS[0], VIEWPORTS[4]], ids=["1280x633", "390x844"])
+def test_a_7x7_game_fits_the_window(server7, browser, width, height, touch):
+    """The map draws the study's grid (7 x 7 here) in the same box, at a laptop and a phone size."""
+    url, app = server7
+    play_and_check(url, app, browser, width, height, touch, f"layout7-{width}x{height}")
+
+
+def play_and_check(url, app, browser, width: int, height: int, touch: bool, name: str) -> None:
     ctx = browser.new_context(viewport={"width": width, "height": height}, has_touch=touch, is_mobile=touch)
     page = ctx.new_page()
     problems = []
     page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
     page.on("console", lambda msg: problems.append(msg.text) if msg.type == "error" else None)
-    name = f"layout-{width}x{height}"
     page.goto(f"{url}/s/t?participant={name}")
     page.click("#consent-accept")
     page.wait_for_url("**/s/t/instructions")
