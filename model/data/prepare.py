@@ -89,6 +89,12 @@ class ImportOptions:
     patch: int = 48
     gap: int = 4
 
+    def __post_init__(self) -> None:
+        # The options are hashed into the dataset's hash: 700 and 700.0 must name one dataset.
+        object.__setattr__(self, "world", float(self.world))
+        object.__setattr__(self, "max_nodata_per_patch", float(self.max_nodata_per_patch))
+        object.__setattr__(self, "fractions", tuple(float(f) for f in self.fractions))
+
     def validate(self) -> None:
         if self.units not in ("px", "m"):
             raise ImportFailed(f"units must be 'px' or 'm', not {self.units!r}")

@@ -247,6 +247,7 @@ def evaluate_dense(dataset: PreparedDataset | str | Path, specs: list[str | Agen
         raise ValueError("no agents to evaluate")
     names = [a.name for _, a in agents]
     names += [n for n in DenseFolder(out / "dense").agents if n not in names]   # earlier calls' agents stay paired
+    check_groups(opts.groups, names)        # before any game is played: a typo costs nothing
     evaluate(ds, [spec for spec, _ in agents], out / "fixed", opts.eval_options)
     games = {T: dense_games(ds, opts.split, T, opts.per_difficulty, opts.pair_seed) for T in opts.max_moves}
     folder = DenseFolder(out / "dense")
@@ -302,8 +303,20 @@ def _pct(ci):
     return None if ci is None else (100 * ci[0], 100 * ci[1])
 
 
+def check_groups(groups, names: list[str]) -> None:
+    """Every member of every --group must be one of the agents (a misspelt one would drop the
+    whole group from the report without a word)."""
+    for g, members in groups:
+        unknown = [m for m in members if m not in names]
+        if unknown:
+            raise ValueError(f"--group {g}: {', '.join(map(repr, unknown))} "
+                             f"{'is not an agent' if len(unknown) == 1 else 'are not agents'} of this "
+                             f"evaluation (its agents: {', '.join(names)})")
+
+
 def dense_report(out: Path, ds: PreparedDataset, names: list[str], opts: DenseOptions) -> dict:
     out = Path(out)
+    check_groups(opts.groups, names)
     fixed_f, dense_f = EvalFolder(out / "fixed"), DenseFolder(out / "dense")
     Ts = list(opts.max_moves)
     dense_runs, fixed_runs = _runs(dense_f, names, Ts), _runs(fixed_f, names, Ts)

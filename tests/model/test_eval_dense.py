@@ -111,6 +111,18 @@ def test_cluster_bootstrap_and_mcnemar():
     assert (t["both"], t["a_only"], t["b_only"], t["neither"]) == (1, 2, 0, 2) and t["p_value"] == pytest.approx(0.5)
 
 
+def test_a_group_naming_no_agent_is_refused_before_playing(small_dataset, ckpts, tmp_path, capsys):
+    emb, _ = ckpts
+    out = tmp_path / "dense"
+    args = ["eval", str(small_dataset.path), "--protocol", "dense", "--pairs-per-difficulty", "1", "--out", str(out),
+            "--quiet", "--group", "both=privileged-local,privileged-locl",
+            "--agents", "privileged-random", f"privileged-local:{emb}"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "--group both: 'privileged-locl' is not an agent of this evaluation" in err
+    assert not (out / "dense").exists() or not any((out / "dense").iterdir())     # nothing was played
+
+
 def test_dense_eval_writes_the_paired_tables_and_resumes(small_dataset, ckpts, tmp_path, monkeypatch, capsys):
     emb, ag = ckpts
     out = tmp_path / "dense"
