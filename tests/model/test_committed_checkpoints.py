@@ -171,7 +171,7 @@ def test_published_grid_numbers_reproduce(dubai_grids, n, spec, name):
     assert f"{s.success_pct:.1f}" == row[3] and f"{s.step_ratio:.2f}" == row[5]
 
 
-@pytest.mark.parametrize("name", ["airloc-7x7-seed0", "airloc-7x7-seed2"])
+@pytest.mark.parametrize("name", ["airloc-7x7-seed0", "airloc-7x7-seed1", "airloc-7x7-seed2"])
 def test_published_7x7_trained_numbers_reproduce(dubai_grids, name):
     """The agents trained on the 7x7 import replay the grids page's fixed-list numbers, and were
     trained on exactly that import."""
