@@ -316,11 +316,14 @@ def _median_member(names: list[str], values: list[float]) -> str:
     return f"{(values[lo] + values[hi]) / 2:.1f} (between {names[lo]} and {names[hi]})"
 
 
-def _group_parts(rep: dict, group: str, T: int | None) -> tuple[dict, list[dict]]:
+def _group_parts(rep: dict, group: str, T: int | None) -> tuple[dict, list[dict], list[str], list[float], list[float]]:
+    """The group's row, its members' rows, their names and their fixed and dense success %."""
     g = _row(rep, group, T)
     if g["play"] != "group":
         raise ValueError(f"{group} is not a --group row of the report")
-    return g, [_row(rep, m, g["T"]) for m in g["group"]["members"]]
+    members = [_row(rep, m, g["T"]) for m in g["group"]["members"]]
+    return (g, members, [m["agent"] for m in members], [m["fixed"]["summary"]["success_pct"] for m in members],
+            [m["dense"]["success_pct"] for m in members])
 
 
 def _diff_cells(rep: dict, a: str, b: str | None, T: int) -> list[str]:
@@ -335,11 +338,8 @@ def dense_seeds_table(rep: dict, group: str, reference: str | None = None, T: in
     members; the dense interval is the group row's, the per-game mean over the members) and the
     median member, on the fixed list and on the dense games; with `reference`, each one's paired
     dense difference against it."""
-    g, members = _group_parts(rep, group, T)
+    g, members, names, fixed, dense = _group_parts(rep, group, T)
     T = g["T"]
-    names = [m["agent"] for m in members]
-    fixed = [m["fixed"]["summary"]["success_pct"] for m in members]
-    dense = [m["dense"]["success_pct"] for m in members]
     rows = [[m["agent"], _f(m["fixed"]["summary"]["success_pct"], 1), _f(m["fixed"]["summary"]["step_ratio"], 2),
              _f(m["dense"]["success_pct"], 1), _f(m["dense"]["step_ratio"], 2)]
             + _diff_cells(rep, m["agent"], reference, T)
@@ -362,12 +362,9 @@ def grids_table(reps: list[dict], group: str, reference: str, agents: list[str] 
     agents = agents or []
     rows = []
     for rep in reps:
-        g, members = _group_parts(rep, group, None)
+        g, _, names, fixed, dense = _group_parts(rep, group, None)
         T, cfg = g["T"], rep["config"]
         n = max(int(k) for k in g["dense"]["summary"]["by_difficulty"]) + 1
-        names = [m["agent"] for m in members]
-        fixed = [m["fixed"]["summary"]["success_pct"] for m in members]
-        dense = [m["dense"]["success_pct"] for m in members]
         r = _row(rep, reference, T)
         others = []
         for a in agents:
