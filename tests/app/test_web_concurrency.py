@@ -152,6 +152,40 @@ def test_a_read_never_waits_for_a_writer(dataset, tmp_path):
         assert r.status_code == 200 and r.json()["moves_made"] == 1
 
 
+@pytest.mark.allow_loop_db
+def test_the_event_loop_guard_catches_a_handler_that_blocks_the_loop(dataset, tmp_path,
+                                                                       no_database_call_on_the_event_loop):
+    """The guard every web test runs under (tests/app/conftest.py) is what keeps issue 13's deadlock
+    from coming back: the server froze when consent, login and friends did their database work in
+    `async def` handlers, on the loop. An async handler written that way again is caught; the same
+    work handed to the threadpool is not."""
+    from fastapi.concurrency import run_in_threadpool
+    from fastapi.testclient import TestClient
+
+    f = study_file(tmp_path, dataset, per_difficulty={1: 1})
+    app = create_app(Settings(database_url=db_url(tmp_path), studies=[f], researcher_password="a long test password"))
+
+    def count_participants():
+        with app.state.db.read() as db:
+            return db.scalar(select(func.count()).select_from(m.Participant))
+
+    @app.get("/blocks-the-loop")
+    async def blocks_the_loop():
+        return {"n": count_participants()}
+
+    @app.get("/hands-it-off")
+    async def hands_it_off():
+        return {"n": await run_in_threadpool(count_participants)}
+
+    guard = no_database_call_on_the_event_loop
+    with TestClient(app, base_url="http://testserver", follow_redirects=False) as c:
+        assert c.post("/s/t/consent", data={"decision": "accept", "participant": "p1"}).status_code == 303
+        assert c.get("/hands-it-off").json() == {"n": 1}
+        assert guard.offences == []
+        assert c.get("/blocks-the-loop").json() == {"n": 1}
+    assert guard.offences and "blocks_the_loop" in guard.offences[0]
+
+
 def serve(study: Path, db_url: str, port: int, *extra: str) -> subprocess.Popen:
     env = {**os.environ, "AIRLOC_RESEARCHER_PASSWORD": "a long test password"}
     return subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--study", str(study), "--db", db_url,
