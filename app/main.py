@@ -135,7 +135,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
                studies: dict[str, LoadedStudy] | None = None) -> FastAPI:
     settings = settings or Settings()
     studies = studies if studies is not None else load_studies(settings)
-    database = Database(settings.database_url, pool_size=settings.threads, write_wait_s=settings.write_wait_s,
+    database = Database(settings.database_url, pool_size=settings.request_threads, write_wait_s=settings.write_wait_s,
                         synchronous=settings.sqlite_synchronous, background_checkpoint=True)
     checkpointer = Checkpointer(database)
     credentials = _set_up(database, studies, settings, clock, sweep_now=True)
@@ -150,7 +150,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
     async def lifespan(app: FastAPI):
         # Threads for the plain handlers: as many as pooled read connections, so a handler never
         # waits for a connection that another handler waiting for a thread holds.
-        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.threads
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.request_threads
 
         async def sweeper():
             # Time out games left running and release abandoned slots even when nobody calls.

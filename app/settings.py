@@ -36,8 +36,18 @@ class Settings(BaseSettings):
     # so a header cannot change who the login throttle sees.
     trusted_proxies: str = ""
 
-    # Threads for request handlers, and as many pooled database connections for reads.
-    threads: int = Field(40, ge=2, le=512)
+    # Threads for request handlers (per worker), and as many pooled database connections.
+    # Unset: 40 on SQLite, where threads queue for the one write lock and reads must still find
+    # a thread; 8 on PostgreSQL, where a handler waits on the network several times a move and
+    # every return fights the others for the interpreter lock: at 400 paced participants on two
+    # workers, 8 threads used a third less CPU per request than 40 (docs/study.md, fourth round).
+    threads: int | None = Field(None, ge=2, le=512)
+
+    @property
+    def request_threads(self) -> int:
+        if self.threads is not None:
+            return self.threads
+        return 40 if self.database_url.startswith("sqlite") else 8
     # A write waits at most this long for the database (then 503 with Retry-After).
     write_wait_s: float = Field(10.0, gt=0, le=120)
     # SQLite's synchronous setting. NORMAL (default, WAL mode): a committed move survives a crash

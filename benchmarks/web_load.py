@@ -194,8 +194,8 @@ def start_server(args, tmp: Path) -> tuple[subprocess.Popen, str, str]:
     raise RuntimeError("the server did not answer within 60 s")
 
 
-def tree_cpu_s(pids: list[int]) -> float:
-    """CPU seconds (user + system) used so far by these processes and their descendants, those
+def tree_cpu_s(pids: list[int]) -> tuple[float, float]:
+    """CPU seconds (user, system) used so far by these processes and their descendants, those
     still running and those that ended and were waited for (Linux /proc)."""
     tick = os.sysconf("SC_CLK_TCK")
     stats = {}
@@ -205,13 +205,14 @@ def tree_cpu_s(pids: list[int]) -> float:
                 f = (d / "stat").read_text().rsplit(")", 1)[1].split()
             except OSError:
                 continue
-            # ppid; utime + stime + cutime + cstime (the last two: children already waited for)
-            stats[int(d.name)] = (int(f[1]), (int(f[11]) + int(f[12]) + int(f[13]) + int(f[14])) / tick)
-    keep, total = set(pids), 0.0
-    for pid, (ppid, _) in sorted(stats.items()):
+            # ppid; utime + cutime, stime + cstime (c: children already waited for)
+            stats[int(d.name)] = (int(f[1]), (int(f[11]) + int(f[13])) / tick, (int(f[12]) + int(f[14])) / tick)
+    keep = set(pids)
+    for pid, (ppid, _, _) in sorted(stats.items()):
         if ppid in keep:
             keep.add(pid)
-    return sum(cpu for pid, (_, cpu) in stats.items() if pid in keep)
+    return (sum(u for pid, (_, u, _) in stats.items() if pid in keep),
+            sum(k for pid, (_, _, k) in stats.items() if pid in keep))
 
 
 def stored_moves(db: str) -> int:
@@ -288,16 +289,15 @@ def main() -> None:
                 worker = subprocess.Popen([sys.executable, "-m", "app.cli", "worker", "--db", db],
                                           cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         load_before = os.getloadavg()
-        servers = [p.pid for p in (proc, worker) if p is not None]
-        cpu_before, own_before = tree_cpu_s(servers), time.process_time()
-        db_before = tree_cpu_s([postmaster]) if postmaster else None
+        trees = {"server": [proc.pid] if proc is not None else [], "agent_worker": [worker.pid] if worker else [],
+                 "database": [postmaster] if postmaster else []}
+        cpu_before, own_before = {k: tree_cpu_s(v) for k, v in trees.items() if v}, time.process_time()
         try:
             gc.collect()
             gc.freeze()         # as the server does: full collections then skip what was imported
             st, wall = asyncio.run(run(args, base))
             load_after = os.getloadavg()
-            server_cpu = tree_cpu_s(servers) - cpu_before
-            db_cpu = tree_cpu_s([postmaster]) - db_before if postmaster else None
+            cpu = {k: [a - b for a, b in zip(tree_cpu_s(trees[k]), before)] for k, before in cpu_before.items()}
             client_cpu = time.process_time() - own_before
             t = time.perf_counter()
             try:        # is the server still answering once the participants have gone?
@@ -332,11 +332,11 @@ def main() -> None:
         "endpoints": {k: {"n": len(v), "p50_ms": pct(v, 0.5), "p95_ms": pct(v, 0.95), "p99_ms": pct(v, 0.99),
                           "max_ms": round(max(v) * 1000, 1)} for k, v in sorted(st.lat.items())},
         "requests_per_s": round(sum(len(v) for v in st.lat.values()) / wall, 1),
-        # the server's (and agent worker's) own CPU time over the run, per request answered
-        "server_cpu_s": round(server_cpu, 1) if servers else None,
-        "server_cpu_ms_per_request": round(1000 * server_cpu / max(1, sum(len(v) for v in st.lat.values())), 2)
-        if servers else None,
-        "database_cpu_s": round(db_cpu, 1) if db_cpu is not None else None,    # --postgres: the cluster's
+        # CPU seconds over the run: the web server (all its workers), the agent worker, the
+        # database cluster (--postgres), each as user + system; and the web server's per request
+        "cpu_s": {k: {"user": round(u, 1), "system": round(k_, 1)} for k, (u, k_) in cpu.items()},
+        "server_cpu_ms_per_request": round(1000 * sum(cpu["server"]) / max(1, sum(len(v) for v in st.lat.values())), 2)
+        if "server" in cpu else None,
         "load_generator_cpu_s": round(client_cpu, 1),      # this script's own CPU (same machine)
         "load_generator_loop_lag_ms": {"p50": pct(st.loop_lag, 0.5), "p99": pct(st.loop_lag, 0.99),
                                        "max": round(max(st.loop_lag, default=0) * 1000, 1)},

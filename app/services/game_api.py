@@ -139,18 +139,23 @@ def move(database: Database, studies, token: str, cookies, step: int, action: in
     refused: ApiError | None = None
     with database.write() as db:
         fast = next_move.try_move(db, studies, token, cookies, step, action, reaction_ms, now)
-        if fast is not None:
-            return {**fast, "repeated": False}
-        play, s, p = own_play(db, studies, token, cookies)
-        presence.touch(db, s, p, now)
-        try:
-            res = games.move(db, play, s.grid, step, action, reaction_ms, now)
-        except ApiError as e:
-            if e.code != "time_up":
-                raise
-            refused = e          # leave the block normally: what the refusal changed is committed
-        else:
-            return {**progress.game_view(db, s, p, play, now), "repeated": res.repeated}
+        if fast is None:
+            play, s, p = own_play(db, studies, token, cookies)
+            presence.touch(db, s, p, now)
+            try:
+                res = games.move(db, play, s.grid, step, action, reaction_ms, now)
+            except ApiError as e:
+                if e.code != "time_up":
+                    raise
+                refused = e      # leave the block normally: what the refusal changed is committed
+            else:
+                view = {**progress.game_view(db, s, p, play, now), "repeated": res.repeated}
+    if fast is not None:
+        view, memo = fast
+        next_move.RECENT.put(*memo)         # (committed now)
+        return {**view, "repeated": False}
+    if refused is None:
+        return view
     raise refused
 
 

@@ -7,6 +7,12 @@ tokens, one of the participant's plays, and at most five writes (the move, a new
 play, the participant's last-seen time, a finish), with the same rules (`GameState`) and the
 same answer (`games.render`).
 
+A play's moves and image tokens change only with its move count (both are appended by the move
+that raises it, under the play's lock), so this process keeps them for the plays it has moved
+lately (`Recent`), keyed by the play's token and move count: the next move of the same game
+reads them from there instead of two more queries, whenever the count read under the lock
+still matches. Another worker's move raises the count, so a stale entry never matches.
+
 Only the ordinary case comes here; anything else - no or someone else's cookie, a repeated or
 wrong step, a game not running, a deadline passed, a participant back after a timeout - returns
 None before writing anything, and the caller plays the move through games.move, which owns
@@ -18,6 +24,8 @@ from __future__ import annotations
 
 import hmac
 import secrets
+import threading
+from collections import OrderedDict, namedtuple
 from datetime import datetime
 from typing import Any, Mapping
 
@@ -36,7 +44,7 @@ P, G, U, MV, TK = PLAYS.c, GAMES.c, PEOPLE.c, MOVES.c, TOKENS.c
 
 # Built once, with bound parameters: building a statement per call (and its cache key) cost more
 # than running it. Executed on the session's connection, past the ORM's execute machinery.
-_PLAY = (select(P.id, P.token, P.study_id, P.participant_id, P.practice, P.status, P.time_limit_s,
+_PLAY = (select(P.id, P.token, P.study_id, P.participant_id, P.practice, P.status, P.n_moves, P.time_limit_s,
                 P.started_at, P.deadline_at, G.area_id, G.start_row, G.start_col, G.goal_row, G.goal_col,
                 G.max_moves, U.state, U.cookie_hash, U.last_seen_at)
          .select_from(PLAYS.join(GAMES, G.key == P.game_key).join(PEOPLE, U.id == P.participant_id))
@@ -52,10 +60,46 @@ _SET_PLAY = update(PLAYS).where(P.id == bindparam("b_play"))
 _SET_PERSON = update(PEOPLE).where(U.id == bindparam("b_person"))
 
 
+StoredMove = namedtuple("StoredMove", "step action from_row from_col to_row to_col")   # (as _MOVES's rows)
+
+
+class Recent:
+    """The moves and tokens of the plays this process moved lately, as they were after their
+    n-th move (bounded; the least recently used go first). Filled only once a move's
+    transaction has committed, so it never holds a move the database does not."""
+
+    def __init__(self, size: int = 20_000):
+        self.size = size
+        self._by_token: OrderedDict[str, tuple[int, tuple, tuple]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, token: str, n_moves: int) -> tuple[tuple, tuple] | None:
+        with self._lock:
+            hit = self._by_token.get(token)
+            if hit is None or hit[0] != n_moves:
+                return None
+            self._by_token.move_to_end(token)
+            return hit[1], hit[2]
+
+    def put(self, token: str, n_moves: int, moves: tuple, tokens: tuple) -> None:
+        with self._lock:
+            self._by_token[token] = (n_moves, moves, tokens)
+            self._by_token.move_to_end(token)
+            while len(self._by_token) > self.size:
+                self._by_token.popitem(last=False)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._by_token.clear()
+
+
+RECENT = Recent()
+
+
 def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cookies: Mapping[str, str],
-             step: int, action: int, reaction_ms: float | None, now: datetime) -> dict[str, Any] | None:
-    """Play the move and return the game view, or None (nothing written) if it is not the
-    ordinary case."""
+             step: int, action: int, reaction_ms: float | None, now: datetime) -> tuple[dict[str, Any], tuple] | None:
+    """Play the move and return the game view and what to `RECENT.put` once the move is
+    committed, or None (nothing written) if it is not the ordinary case."""
     if not 0 <= action < N_ACTIONS:
         return None
     conn = db.connection()
@@ -68,7 +112,12 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
     if not secret or len(secret) > 100 or not hmac.compare_digest(pp.hash_secret(secret), g.cookie_hash):
         return None
     s = study_of[g.study_id]
-    moves = conn.execute(_MOVES, {"play": g.id}).all()
+    known = RECENT.get(g.token, g.n_moves)
+    if known is not None:
+        moves, tokens = known
+    else:
+        moves = tuple(conn.execute(_MOVES, {"play": g.id}))
+        tokens = tuple(tuple(t) for t in conn.execute(_TOKENS, {"play": g.id}))
     if step != len(moves):
         return None
 
@@ -77,7 +126,6 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
     before = state.position
     state.step(action)
 
-    tokens = [tuple(t) for t in conn.execute(_TOKENS, {"play": g.id})]
     time_left = None if g.deadline_at is None else max(0.0, (g.deadline_at - now).total_seconds())
     conn.execute(_ADD_MOVE, {
         "play_id": g.id, "step": step, "action": action, "from_row": before[0], "from_col": before[1],
@@ -86,7 +134,8 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
     if not any(t[0] == games.SEEN and (t[1], t[2]) == state.position for t in tokens):
         t = (games.SEEN, state.position[0], state.position[1], secrets.token_urlsafe(18))
         conn.execute(_ADD_TOKEN, {"play_id": g.id, "role": t[0], "row": t[1], "col": t[2], "token": t[3]})
-        tokens.append(t)
+        tokens = (*tokens, t)
+    moves = (*moves, StoredMove(step, action, *before, *state.position))
     changes: dict[str, Any] = {"n_moves": state.moves_made}
     if state.done:
         changes.update(status=m.DONE, outcome=state.outcome, ended_at=now,
@@ -107,9 +156,10 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
             conn.execute(_ADD_EVENT, {"study_id": g.study_id, "participant_id": g.participant_id, "play_id": None,
                                       "kind": "finished", "at": now, "client_ms": None, "detail": None})
 
-    return games.render(
+    view = games.render(
         s.grid, token=g.token, practice=g.practice, status=changes.get("status", g.status),
         max_moves=g.max_moves, time_limit_s=g.time_limit_s, state=state, tokens=tokens,
         time_left=None if state.done else time_left,
         time_used=games.clock_used_s(g.started_at, now, g.time_limit_s) if state.done else None,
         number=number, of=of, png=lambda cell: s.images.png(g.area_id, cell))
+    return view, (g.token, state.moves_made, moves, tokens)

@@ -127,3 +127,44 @@ def test_fast_path_is_taken(tmp_path, dataset, monkeypatch):
     assert other.post(f"/api/games/{g['game']}/moves", json={"step": 1, "action": 2}).status_code == 401
     assert [x is not None for x in taken] == [True, False, False]
     app.state.sessions.dispose()
+
+
+def test_a_games_history_is_read_again_once_another_worker_has_moved(tmp_path, dataset, monkeypatch):
+    """The Core path keeps a game's moves and tokens from its last move (next_move.RECENT) and
+    uses them only while the move count read under the play's lock still matches. A move made
+    elsewhere (another worker; here the ORM path, which leaves the memo behind) raises the count,
+    so the next move reads the history from the database and answers as if there were no memo."""
+    pick = random.Random(7)                    # a practice game these four moves do not win
+    for name in ("random", "shuffle", "choice", "sample", "randrange"):
+        monkeypatch.setattr(assignment._rng, name, getattr(pick, name))
+    got = []
+    real_get = next_move.RECENT.get
+    monkeypatch.setattr(next_move.RECENT, "get", lambda *a: got.append(r := real_get(*a)) or r)
+    f = tmp_path / "study.toml"
+    f.write_text(study_toml(dataset.path, time_limit_s=600))
+    app = create_app(Settings(database_url=db_url(tmp_path), studies=[f]), clock=FakeClock())
+    c = TestClient(app, base_url="http://testserver")
+    c.post("/s/t/consent", data={"decision": "accept", "participant": "p1"}, follow_redirects=False)
+    g = c.post(f"/api/games/{c.post('/api/s/t/practice').json()['game']}/start").json()
+
+    def move(step, action):
+        r = c.post(f"/api/games/{g['game']}/moves", json={"step": step, "action": action})
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    move(0, 2)                                   # no memo yet: read from the database
+    move(1, 2)                                   # the memo of move 0
+    real_try = next_move.try_move
+    monkeypatch.setattr(next_move, "try_move", lambda *a, **k: None)
+    elsewhere = move(2, 4)                       # as another worker would: the memo is now behind
+    monkeypatch.setattr(next_move, "try_move", real_try)
+    after = move(3, 6)
+    assert [x is not None for x in got] == [False, True, False]
+    next_move.RECENT.clear()
+    fresh = c.get(f"/api/games/{g['game']}").json()
+    assert normal(after) == {**normal(fresh), "repeated": False}      # path, seen cells, position, image
+    assert elsewhere["moves_made"] == 3 and after["moves_made"] == 4
+    with app.state.sessions() as db:
+        steps = db.scalars(select(m.Move.step).order_by(m.Move.step)).all()
+    assert steps == [0, 1, 2, 3]
+    app.state.sessions.dispose()

@@ -94,6 +94,15 @@ def test_settings_from_environment(monkeypatch, tmp_path):
     assert s.database_url.endswith("env.sqlite") and s.max_body_bytes == 2048
 
 
+def test_request_threads_follow_the_backend_unless_set(monkeypatch):
+    monkeypatch.delenv("AIRLOC_THREADS", raising=False)
+    assert Settings(database_url="sqlite:///x.sqlite").request_threads == 40
+    assert Settings(database_url="postgresql+psycopg://u@h/db").request_threads == 8
+    assert Settings(database_url="postgresql+psycopg://u@h/db", threads=24).request_threads == 24
+    monkeypatch.setenv("AIRLOC_THREADS", "12")
+    assert Settings(database_url="sqlite:///x.sqlite").request_threads == 12
+
+
 def test_same_study_id_twice_is_refused(dataset, tmp_path):
     a, b = tmp_path / "a.toml", tmp_path / "b.toml"
     a.write_text(study_toml(dataset.path))
