@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from loop_guard import no_database_call_on_the_event_loop  # noqa: F401  (autouse)
+
 ROOT = Path(__file__).resolve().parent.parent
 SHARED = ROOT.parent / "shared"
 DUBAI = SHARED / "data" / "dubai"

@@ -155,7 +155,7 @@ def test_a_read_never_waits_for_a_writer(dataset, tmp_path):
 @pytest.mark.allow_loop_db
 def test_the_event_loop_guard_catches_a_handler_that_blocks_the_loop(dataset, tmp_path,
                                                                        no_database_call_on_the_event_loop):
-    """The guard every web test runs under (tests/app/conftest.py) is what keeps issue 13's deadlock
+    """The guard every test runs under (tests/loop_guard.py) is what keeps issue 13's deadlock
     from coming back: the server froze when consent, login and friends did their database work in
     `async def` handlers, on the loop. An async handler written that way again is caught; the same
     work handed to the threadpool is not."""

@@ -1,5 +1,5 @@
-"""Every web test also checks the rule the server's concurrency rests on: no database statement
-runs on the event loop's thread. One that did would stall every request in flight while it
+"""Every test (the fixture is autouse, imported by tests/conftest.py) also checks the rule the
+server's concurrency rests on: no database statement runs on the event loop's thread. One that did would stall every request in flight while it
 waited for SQLite's write lock, and the holder of that lock may itself need the loop to finish:
 the deadlock of issue 13. Handlers that touch the database are plain `def` (run in the
 threadpool), and async ones hand their database work to `run_in_threadpool`."""
@@ -14,7 +14,7 @@ import pytest
 from sqlalchemy import event
 from sqlalchemy.engine import Engine
 
-ROOT = str(Path(__file__).resolve().parents[2])
+ROOT = str(Path(__file__).resolve().parents[1])
 
 
 class LoopGuard:
