@@ -26,6 +26,8 @@ class LoopGuard:
             asyncio.get_running_loop()
         except RuntimeError:
             return          # a worker thread, a command-line tool, the test itself: fine
+        if asyncio.current_task() is None:
+            return          # a loop in this thread, but no task of it running (Playwright's sync API)
         ours = [f for f in traceback.extract_stack()[:-1]
                 if f.filename.startswith(ROOT) and "site-packages" not in f.filename]
         where = "".join(traceback.format_list(ours[-6:]))
