@@ -108,7 +108,12 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
     train = load_split(ds, "train", with_masks=args.seg == "gt")
     val = load_split(ds, "val", with_masks=args.seg == "gt")
     g = ds.grid
-    mean, std = channel_stats(train.areas)
+    other = ocfg = None
+    if init_from:
+        other, ocfg, _ = load_pair_network(init_from)
+    # A warm start keeps the normalisation its weights were trained with (a 5x5 embedder's, on
+    # a 7x7 import of the same images, say); a cold start takes this training split's.
+    mean, std = (ocfg.norm_mean, ocfg.norm_std) if ocfg is not None else channel_stats(train.areas)
     cfg = EmbedderModelConfig(net=EmbedderConfig(in_channels=4 if args.seg == "gt" else 3, patch=g.patch,
                                                  n_out=len(offsets)),
                               norm_mean=mean, norm_std=std, seg=args.seg,
@@ -118,10 +123,10 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
     torch.manual_seed(args.seed)
     net = PairEmbedder(cfg.net)
     init_weights(net)
-    if init_from:
-        other, ocfg, _ = load_pair_network(init_from)
-        if ocfg.net.in_channels != cfg.net.in_channels or ocfg.norm_mean != cfg.norm_mean:
-            raise ValueError(f"{init_from} takes other inputs (channels or normalisation) than this run")
+    if other is not None:
+        if ocfg.net.in_channels != cfg.net.in_channels or ocfg.seg != cfg.seg:
+            raise ValueError(f"{init_from} takes {ocfg.net.in_channels} input channels (seg {ocfg.seg!r}), "
+                             f"this run {cfg.net.in_channels} (seg {cfg.seg!r})")
         net.load_state_dict({k: v for k, v in other.state_dict().items() if not k.startswith("fc_out.")}, strict=False)
     net.to(dev)   # initialised on the CPU: the same initial weights on every device
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)

@@ -366,6 +366,39 @@ def test_global_classifier_and_agent(smooth_dataset, trained_embedder, tmp_path)
         agent.probs(None)
 
 
+def test_global_on_another_grid_keeps_the_warm_starts_normalisation(smooth_dataset, trained_embedder,
+                                                                     tmp_path):
+    """A Global classifier for a 3x3 import of the same images, warm-started from the 5x5
+    embedder (as docs/results/grids.md trains the 7x7 and 9x9 ones): the 3x3 split's own pixel
+    statistics differ, and the run keeps the embedder's, which its first layer was trained on."""
+    from model.data import importers
+    from model.data.dataset import PreparedDataset
+    from model.data.prepare import ImportOptions, build_dataset
+
+    root = smooth_dataset.path.parent
+    sources, info = importers.folder(root / "imgs", root / "masks")
+    build_dataset(tmp_path / "s3", "s3", sources, info,
+                  ImportOptions(world=300.0, area_px=152, grid_rows=3, grid_cols=3, fractions=(0.5, 0.25, 0.25)),
+                  progress=False)
+    ds3 = PreparedDataset.open(tmp_path / "s3")
+    emb, _ = trained_embedder
+    _, ecfg, _ = load_pair_network(emb)
+    assert channel_stats(load_split(ds3, "train").areas)[0] != ecfg.norm_mean
+    best = global_offsets.train(global_offsets.GlobalArgs(str(ds3.path), iters=4, batch=16, val_every=2,
+                                                          threads=1, init_embedder=str(emb),
+                                                          run=str(tmp_path / "g3")), progress=False)
+    agent = GlobalAgent.from_checkpoint(best)
+    assert (agent.cfg.norm_mean, agent.cfg.norm_std) == (ecfg.norm_mean, ecfg.norm_std)
+    assert len(agent.offsets) == 24 and (agent.cfg.grid_rows, agent.cfg.grid_cols) == (3, 3)
+    gm = ds3.games("val")[0]
+    assert play(agent, context_for(ds3, gm), gm).outcome in ("success", "out_of_moves")
+    seg_emb = _untrained_embedder(smooth_dataset, tmp_path / "seg.pt", "gt")
+    with pytest.raises(ValueError, match="4 input channels"):
+        global_offsets.train(global_offsets.GlobalArgs(str(ds3.path), iters=2, batch=16, threads=1,
+                                                       init_embedder=str(seg_emb), run=str(tmp_path / "g4")),
+                             progress=False)
+
+
 def test_cli_trains_and_reports(smooth_dataset, tmp_path, capsys):
     from app.cli import main
 
