@@ -171,15 +171,18 @@ def test_published_grid_numbers_reproduce(dubai_grids, n, spec, name):
     assert f"{s.success_pct:.1f}" == row[3] and f"{s.step_ratio:.2f}" == row[5]
 
 
-@pytest.mark.parametrize("n, name", [(7, "airloc-7x7-seed0"), (7, "airloc-7x7-seed1"), (7, "airloc-7x7-seed2"),
-                                     (9, "airloc-9x9-seed0")])
-def test_published_grid_trained_numbers_reproduce(dubai_grids, n, name):
+@pytest.mark.parametrize("n, kind, name", [(7, "airloc", "airloc-7x7-seed0"), (7, "airloc", "airloc-7x7-seed1"),
+                                           (7, "airloc", "airloc-7x7-seed2"), (9, "airloc", "airloc-9x9-seed0"),
+                                           (7, "global", "global"), (9, "global", "global")])
+def test_published_grid_trained_numbers_reproduce(dubai_grids, n, kind, name):
     """The agents trained on the 7x7 and 9x9 imports replay the grids page's fixed-list numbers,
     and were trained on exactly that import."""
     ds = dubai_grids[n]
     path = CHECKPOINTS / f"dubai-{n}x{n}" / f"{name}.pt"
     assert checkpoint.load(path)["meta"]["dataset_hash"] == ds.hash
     T = GRIDS[n][2]
-    s = summarize(play_unit(build(f"airloc:{path}"), ds, ds.games("test", T), ARGMAX))
+    s = summarize(play_unit(build(f"{kind}:{path}"), ds, ds.games("test", T), ARGMAX))
     row = _grids_row(n, name)
-    assert row[2] == str(T) and f"{s.success_pct:.1f}" == row[3] and f"{s.step_ratio:.2f}" == row[5]
+    assert row[2] == str(T) and f"{s.success_pct:.1f}" == row[3]
+    if kind == "airloc":                 # (a Global jump has no step ratio: "–")
+        assert f"{s.step_ratio:.2f}" == row[5]
