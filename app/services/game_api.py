@@ -22,8 +22,6 @@ from app.services import participants as pp
 from app.services import presence
 from app.services.studies import LoadedStudy
 
-MAX_TOKEN = 64
-
 
 def participant(db: Session, s: LoadedStudy, cookies: Mapping[str, str]) -> m.Participant:
     p = pp.by_cookie(db, s.id, cookies.get(pp.cookie_name(s.id)))
@@ -49,7 +47,7 @@ def own_play(db: Session, studies: Mapping[str, LoadedStudy], token: str,
     play = db.scalar(select(m.Play).where(m.Play.token == token).with_for_update(of=m.Play)
                      .options(joinedload(m.Play.game, innerjoin=True), selectinload(m.Play.moves),
                               selectinload(m.Play.tokens))) \
-        if len(token) <= MAX_TOKEN else None
+        if len(token) <= games.MAX_TOKEN else None
     if play is None or play.study_id not in studies:
         raise not_found("no such game")
     s = studies[play.study_id]
@@ -64,7 +62,11 @@ def own_play(db: Session, studies: Mapping[str, LoadedStudy], token: str,
 # -- the participant's session ----------------------------------------------------------------------
 
 def session_view(database: Database, s: LoadedStudy, cookies, now: datetime) -> dict[str, Any]:
+    """Between games in SQL Core (next_move.try_session), with a game running through the ORM."""
     with database.write() as db:
+        fast = next_move.try_session(db, s, cookies, now)
+        if fast is not None:
+            return fast
         p = seen(db, s, cookies, now)
         return progress.session_view(db, s, p, now)
 
@@ -119,7 +121,12 @@ def game_state(database: Database, studies, token: str, cookies, now: datetime) 
 
 
 def start(database: Database, studies, token: str, cookies, now: datetime) -> dict[str, Any]:
+    """Start the clock. The ordinary start is played in SQL Core (next_move.try_start), every
+    other case here through the ORM."""
     with database.write() as db:
+        fast = next_move.try_start(db, studies, token, cookies, now)
+        if fast is not None:
+            return fast
         play, s, p = own_play(db, studies, token, cookies)
         presence.touch(db, s, p, now)
         pp.require_active(p)
@@ -162,7 +169,7 @@ def move(database: Database, studies, token: str, cookies, step: int, action: in
 def patch_png(database: Database, studies, token: str, cookies) -> bytes:
     """A patch the participant has been shown. The most frequent request of a study (one per
     move), so one read-only query answers who may see it; the image is cut outside it."""
-    if len(token) > MAX_TOKEN:
+    if len(token) > games.MAX_TOKEN:
         raise not_found("no such image")
     with database.read() as db:
         row = db.execute(

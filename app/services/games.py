@@ -39,6 +39,7 @@ from app.services.studies import LoadedStudy
 from model.records import GameSpec
 
 GOAL, SEEN = "goal", "seen"
+MAX_TOKEN = 64          # a game's or an image's token is 24 characters; longer ones are not looked up
 # A participant heard from within this many seconds of the deadline was there when it ran out.
 NEAR_S = 15.0
 LEAVE_EVENTS = ("unload", "hidden")                                   # the page closed or out of view

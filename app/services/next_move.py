@@ -1,6 +1,7 @@
-"""The common move in SQL Core: the next step of a running game, in time, by its own participant.
+"""A game's common requests in SQL Core: its next move, in time, by its own participant (a
+study's most frequent request), and its start (the costliest of the common ones through the ORM).
 
-A study's most frequent request. Through the ORM (games.move) it loads a play, its game, moves,
+The move. Through the ORM (games.move) it loads a play, its game, moves,
 image tokens, the participant and all their plays as objects and flushes them back: most of a
 move's server time. Here the same move is one joined read of the play, one of its moves and
 tokens, one of the participant's plays, and at most five writes (the move, a new image token, the
@@ -18,6 +19,17 @@ wrong step, a game not running, a deadline passed, a participant back after a ti
 None before writing anything, and the caller plays the move through games.move, which owns
 every such rule. tests/app/test_web_move_paths.py plays random games both ways and compares the
 answers and the stored rows.
+
+The start (`try_start`) is the same idea for `POST /games/{token}/start` in the ordinary case:
+the participant's next game, not started, no other game running, the participant active. One
+joined read of the play and its participant, one of the participant's plays, and the writes of
+games.start (the clock, the goal's and the start's image tokens, the `game_started` event, the
+last-seen time). The same test plays every start both ways.
+
+The session view between games (`try_session`, `GET /api/s/{id}/session` when no game is
+running: what the page asks after each game) reads the participant and their plays with their
+games in two queries and writes at most the last-seen time; with a game running it leaves the
+view to progress.session_view, which may have to end that game first.
 """
 
 from __future__ import annotations
@@ -26,14 +38,14 @@ import hmac
 import secrets
 import threading
 from collections import OrderedDict, namedtuple
-from datetime import datetime
+from datetime import datetime, timedelta
 from typing import Any, Mapping
 
 from sqlalchemy import bindparam, insert, select, update
 from sqlalchemy.orm import Session
 
 from app import models as m
-from app.services import games
+from app.services import games, progress
 from app.services import participants as pp
 from app.services.studies import LoadedStudy
 from model.env.grid import N_ACTIONS, GameState
@@ -53,7 +65,19 @@ _PLAY = (select(P.id, P.token, P.study_id, P.participant_id, P.practice, P.statu
 _MOVES = (select(MV.step, MV.action, MV.from_row, MV.from_col, MV.to_row, MV.to_col)
           .where(MV.play_id == bindparam("play")).order_by(MV.step))
 _TOKENS = select(TK.role, TK.row, TK.col, TK.token).where(TK.play_id == bindparam("play"))
-_PLAYS = select(P.id, P.practice, P.status, P.ordinal).where(P.participant_id == bindparam("person"))
+_PLAYS = (select(P.id, P.practice, P.status, P.ordinal).where(P.participant_id == bindparam("person"))
+          .order_by(P.id))                    # (Participant.plays's order)
+_TO_START = (select(P.id, P.token, P.study_id, P.participant_id, P.practice, P.status, P.time_limit_s,
+                    G.area_id, G.start_row, G.start_col, G.goal_row, G.goal_col, G.max_moves,
+                    U.state, U.cookie_hash, U.last_seen_at)
+             .select_from(PLAYS.join(GAMES, G.key == P.game_key).join(PEOPLE, U.id == P.participant_id))
+             .where(P.token == bindparam("token"))
+             .with_for_update(of=PLAYS))
+_PERSON = select(U.id, U.state, U.last_seen_at).where(U.cookie_hash == bindparam("hash"),
+                                                    U.study_id == bindparam("study"))
+_PLAYS_GAMES = (select(P.id, P.token, P.practice, P.status, P.ordinal, P.time_limit_s, G.max_moves)
+                .select_from(PLAYS.join(GAMES, G.key == P.game_key))
+                .where(P.participant_id == bindparam("person")).order_by(P.id))
 _ADD_MOVE, _ADD_TOKEN, _ADD_EVENT = insert(MOVES), insert(TOKENS), insert(EVENTS)
 # (SET columns come from the parameters' names; the b_ names are the WHERE's)
 _SET_PLAY = update(PLAYS).where(P.id == bindparam("b_play"))
@@ -163,3 +187,93 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
         time_used=games.clock_used_s(g.started_at, now, g.time_limit_s) if state.done else None,
         number=number, of=of, png=lambda cell: s.images.png(g.area_id, cell))
     return view, (g.token, state.moves_made, moves, tokens)
+
+
+def try_start(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cookies: Mapping[str, str],
+              now: datetime) -> dict[str, Any] | None:
+    """Start the game and return its view, or None (nothing written) if it is not the ordinary
+    case: that is games.start's, through game_api.start, with every rule and refusal."""
+    if len(token) > games.MAX_TOKEN:
+        return None
+    conn = db.connection()
+    g = conn.execute(_TO_START, {"token": token}).first()
+    if g is None or g.study_id not in study_of or g.status != m.ASSIGNED or g.state not in pp.ACTIVE:
+        return None       # (a participant back after a timeout is restored by presence.touch)
+    secret = cookies.get(pp.cookie_name(g.study_id))
+    if not secret or len(secret) > 100 or not hmac.compare_digest(pp.hash_secret(secret), g.cookie_hash):
+        return None
+    plays = conn.execute(_PLAYS, {"person": g.participant_id}).all()
+    if any(x.status == m.STARTED for x in plays):
+        return None       # another game running (perhaps past its deadline): progress.current's case
+    # progress.current: the next scored game by ordinal once the scored games have begun, else
+    # the first practice game
+    nxt = _next_game(plays, g.state)
+    if nxt is None or nxt.id != g.id:
+        return None
+    s = study_of[g.study_id]
+
+    deadline = None if g.time_limit_s is None else now + timedelta(seconds=g.time_limit_s)
+    conn.execute(_SET_PLAY, {"b_play": g.id, "status": m.STARTED, "started_at": now, "deadline_at": deadline})
+    # an assigned play has no image tokens yet: games.start makes them, and a play never goes back
+    tokens = ((games.GOAL, g.goal_row, g.goal_col, secrets.token_urlsafe(18)),
+              (games.SEEN, g.start_row, g.start_col, secrets.token_urlsafe(18)))
+    conn.execute(_ADD_TOKEN, [{"play_id": g.id, "role": t[0], "row": t[1], "col": t[2], "token": t[3]}
+                              for t in tokens])
+    conn.execute(_ADD_EVENT, {"study_id": g.study_id, "participant_id": g.participant_id, "play_id": g.id,
+                              "kind": "game_started", "at": now, "client_ms": None, "detail": None})
+    if now - g.last_seen_at >= pp.TOUCH_EVERY:           # (presence.touch)
+        conn.execute(_SET_PERSON, {"b_person": g.participant_id, "last_seen_at": now})
+
+    number = of = None
+    if not g.practice:
+        scored = pp.scored_of(plays)
+        number, of = [x.id for x in scored].index(g.id) + 1, len(scored)
+    state = GameState(s.grid, (g.start_row, g.start_col), (g.goal_row, g.goal_col), g.max_moves)
+    return games.render(
+        s.grid, token=g.token, practice=g.practice, status=m.STARTED, max_moves=g.max_moves,
+        time_limit_s=g.time_limit_s, state=state, tokens=tokens,
+        time_left=None if deadline is None else (deadline - now).total_seconds(), time_used=None,
+        number=number, of=of, png=lambda cell: s.images.png(g.area_id, cell))
+
+
+def _next_game(plays, state: str):
+    """progress.current when no game is running: the next scored game by ordinal once the scored
+    games have begun, else the first practice game (rows in Participant.plays's order)."""
+    if state not in pp.ACTIVE:
+        return None
+    if state == m.PLAYING:
+        return min((x for x in plays if x.status == m.ASSIGNED and not x.practice), key=lambda x: x.ordinal,
+                   default=None)
+    return next((x for x in plays if x.status == m.ASSIGNED and x.practice), None)
+
+
+def try_session(db: Session, study: LoadedStudy, cookies: Mapping[str, str], now: datetime) -> dict[str, Any] | None:
+    """progress.session_view while no game of the participant is running, or None (nothing
+    written): no or an unknown cookie, a game running, a participant back after a timeout."""
+    secret = cookies.get(pp.cookie_name(study.id))
+    if not secret or len(secret) > 100:
+        return None
+    conn = db.connection()
+    p = conn.execute(_PERSON, {"hash": pp.hash_secret(secret), "study": study.id}).first()
+    if p is None or p.state == m.TIMED_OUT:
+        return None
+    plays = conn.execute(_PLAYS_GAMES, {"person": p.id}).all()
+    if any(x.status == m.STARTED for x in plays):
+        return None
+    if now - p.last_seen_at >= pp.TOUCH_EVERY:           # (presence.touch)
+        conn.execute(_SET_PERSON, {"b_person": p.id, "last_seen_at": now})
+    scored = pp.scored_of(plays)
+    nxt = _next_game(plays, p.state)
+    current = None
+    if nxt is not None:                 # (games.view of a game not started: no position, no images)
+        number, of = (None, None) if nxt.practice else ([x.id for x in scored].index(nxt.id) + 1, len(scored))
+        current = games.render(study.grid, token=nxt.token, practice=nxt.practice, status=nxt.status,
+                               max_moves=nxt.max_moves, time_limit_s=nxt.time_limit_s, state=None, tokens=(),
+                               time_left=None, time_used=None, number=number, of=of, png=None)
+    return {
+        "state": p.state, "phase": progress.PHASE[p.state],
+        "practice_played": sum(1 for x in plays if x.practice and x.status == m.DONE),
+        "scored_total": len(scored) if scored else study.n_scored,
+        "scored_done": sum(1 for x in scored if x.status == m.DONE),
+        "current": current,
+    }

@@ -1,6 +1,7 @@
-"""The ordinary move has two implementations: SQL Core (app/services/next_move.py, the fast path)
-and the ORM (games.move, every other case). Random studies played both ways, with the same
-clock and the same assignment, must give the same answers and store the same rows."""
+"""The ordinary move and the ordinary start have two implementations: SQL Core
+(app/services/next_move.py, the fast paths) and the ORM (games.move and games.start, every other
+case). Random studies played both ways, with the same clock and the same assignment, must give
+the same answers and store the same rows."""
 
 from __future__ import annotations
 
@@ -34,6 +35,12 @@ def normal(view: dict) -> dict:
     return v
 
 
+def session(c) -> dict:
+    """The session view, without its game's random names."""
+    s = c.get("/api/s/t/session").json()
+    return {**s, "current": s.get("current") and normal(s["current"])}
+
+
 def play_study(tmp_path, dataset, monkeypatch, seed: int, fast: bool, store_practice: bool = True):
     """One participant plays a practice game and every scored game with random moves, pauses,
     retried and late moves. Returns (the answers, the stored rows)."""
@@ -43,6 +50,8 @@ def play_study(tmp_path, dataset, monkeypatch, seed: int, fast: bool, store_prac
         monkeypatch.setattr(assignment._rng, name, getattr(pick, name))
     if not fast:
         monkeypatch.setattr(next_move, "try_move", lambda *a, **k: None)
+        monkeypatch.setattr(next_move, "try_start", lambda *a, **k: None)
+        monkeypatch.setattr(next_move, "try_session", lambda *a, **k: None)
     clock = FakeClock()
     tmp_path.mkdir(parents=True, exist_ok=True)
     f = tmp_path / "study.toml"
@@ -52,9 +61,22 @@ def play_study(tmp_path, dataset, monkeypatch, seed: int, fast: bool, store_prac
     c.post("/s/t/consent", data={"decision": "accept", "participant": "p1"}, follow_redirects=False)
     answers = []
 
+    def last_seen():
+        with app.state.sessions() as db:
+            return db.scalar(select(m.Participant.last_seen_at))
+
     def play(g: dict) -> None:
+        clock.advance(rng.choice([0.5, 12.0]))
+        answers.append((session(c), last_seen()))                 # the page of a game not started
+        if rng.random() < 0.3:                                    # a while on the game's page first
+            clock.advance(rng.choice([2.0, 12.0]))
         g = c.post(f"/api/games/{g['game']}/start").json()
         answers.append(normal(g))
+        with app.state.sessions() as db:                      # what the start wrote, as it wrote it
+            answers.append(db.execute(select(m.Participant.last_seen_at, m.Play.started_at, m.Play.deadline_at)
+                                      .join(m.Play).where(m.Play.token == g["game"])).one())
+        if rng.random() < 0.2:                                    # started twice (a second tab)
+            answers.append(normal(c.post(f"/api/games/{g['game']}/start").json()))
         while g["status"] == "playing":
             clock.advance(rng.choice([0.4, 1.5, 3.0, 11.0]))       # 11 s: the last-seen time is written
             step = g["moves_made"]
@@ -65,14 +87,23 @@ def play_study(tmp_path, dataset, monkeypatch, seed: int, fast: bool, store_prac
                 g = c.get(f"/api/games/{g['game']}").json()
                 answers.append(normal(g))
                 break
+            if rng.random() < 0.1:                                # the page reloaded mid-game
+                answers.append(session(c))
             if rng.random() < 0.2:                                # a retried request
                 again = c.post(f"/api/games/{g['game']}/moves", json={"step": step, "action": 0})
                 answers.append((again.status_code, again.json().get("error")))
             g = r.json()
 
+    answers.append(session(c))
     play(c.post("/api/s/t/practice").json())
+    answers.append(session(c))
     c.post("/api/s/t/scored")
+    with app.state.sessions() as db:                      # a scored game that is not the next one
+        last = db.scalar(select(m.Play.token).where(m.Play.practice.is_(False)).order_by(m.Play.ordinal.desc()))
+    r = c.post(f"/api/games/{last}/start")
+    answers.append((r.status_code, r.json().get("error")))
     while (s := c.get("/api/s/t/session").json()).get("current") is not None:
+        answers.append(session(c))
         play(s["current"])
     answers.append(s)
     with app.state.sessions() as db:
@@ -109,23 +140,57 @@ def test_fast_and_orm_moves_agree(tmp_path, dataset, monkeypatch, seed):
     assert any(x[0] == 200 for x in fast[0] if isinstance(x, tuple))
 
 
-def test_fast_path_is_taken(tmp_path, dataset, monkeypatch):
-    """The ordinary move goes through the Core path (the equality above would hold trivially
-    if it never did)."""
+def spied(tmp_path, dataset, monkeypatch, path: str):
+    """An app whose Core path `path` (a next_move function) records what it returned, with a
+    participant consented in one browser: (app, the browser, the list of returns)."""
     taken = []
-    real = next_move.try_move
-    monkeypatch.setattr(next_move, "try_move", lambda *a, **k: taken.append(r := real(*a, **k)) or r)
+    real = getattr(next_move, path)
+    monkeypatch.setattr(next_move, path, lambda *a, **k: taken.append(r := real(*a, **k)) or r)
     f = tmp_path / "study.toml"
     f.write_text(study_toml(dataset.path))
     app = create_app(Settings(database_url=db_url(tmp_path), studies=[f]), clock=FakeClock())
     c = TestClient(app, base_url="http://testserver")
     c.post("/s/t/consent", data={"decision": "accept", "participant": "p1"}, follow_redirects=False)
+    return app, c, taken
+
+
+def test_fast_path_is_taken(tmp_path, dataset, monkeypatch):
+    """The ordinary move goes through the Core path (the equality above would hold trivially
+    if it never did)."""
+    app, c, taken = spied(tmp_path, dataset, monkeypatch, "try_move")
     g = c.post(f"/api/games/{c.post('/api/s/t/practice').json()['game']}/start").json()
     assert c.post(f"/api/games/{g['game']}/moves", json={"step": 0, "action": 2}).status_code == 200
     assert c.post(f"/api/games/{g['game']}/moves", json={"step": 0, "action": 2}).json()["repeated"] is True
     other = TestClient(app, base_url="http://testserver")
     assert other.post(f"/api/games/{g['game']}/moves", json={"step": 1, "action": 2}).status_code == 401
     assert [x is not None for x in taken] == [True, False, False]
+    app.state.sessions.dispose()
+
+
+def test_fast_start_is_taken(tmp_path, dataset, monkeypatch):
+    """The ordinary start goes through the Core path; another browser's and a second start go
+    through the ORM (and get its answers)."""
+    app, c, taken = spied(tmp_path, dataset, monkeypatch, "try_start")
+    token = c.post("/api/s/t/practice").json()["game"]
+    other = TestClient(app, base_url="http://testserver")
+    assert other.post(f"/api/games/{token}/start").status_code == 401
+    first = c.post(f"/api/games/{token}/start")
+    assert first.status_code == 200 and first.json()["status"] == m.STARTED
+    again = c.post(f"/api/games/{token}/start").json()
+    assert normal(again) == normal(first.json()) and again["goal_image"] == first.json()["goal_image"]
+    assert [x is not None for x in taken] == [False, True, False]
+    app.state.sessions.dispose()
+
+
+def test_fast_session_view_is_taken_between_games_only(tmp_path, dataset, monkeypatch):
+    app, c, taken = spied(tmp_path, dataset, monkeypatch, "try_session")
+    assert TestClient(app, base_url="http://testserver").get("/api/s/t/session").status_code == 401  # no cookie
+    assert "current" not in c.get("/api/s/t/session").json()              # consented, no game yet
+    token = c.post("/api/s/t/practice").json()["game"]
+    assert c.get("/api/s/t/session").json()["current"]["game"] == token   # assigned, not started
+    c.post(f"/api/games/{token}/start")
+    assert c.get("/api/s/t/session").json()["current"]["status"] == m.STARTED   # running: the ORM's
+    assert [x is not None for x in taken] == [False, True, True, False]
     app.state.sessions.dispose()
 
 
