@@ -173,6 +173,7 @@ def test_published_grid_numbers_reproduce(dubai_grids, n, spec, name):
 
 @pytest.mark.parametrize("n, kind, name", [(7, "airloc", "airloc-7x7-seed0"), (7, "airloc", "airloc-7x7-seed1"),
                                            (7, "airloc", "airloc-7x7-seed2"), (7, "airloc", "airloc-7x7-seed3"),
+                                           (7, "airloc", "airloc-7x7-seed4"),
                                            (9, "airloc", "airloc-9x9-seed0"),
                                            (7, "global", "global"), (9, "global", "global")])
 def test_published_grid_trained_numbers_reproduce(dubai_grids, n, kind, name):
