@@ -22,7 +22,7 @@ import secrets
 from collections import Counter
 from datetime import datetime
 
-from sqlalchemy import func, select
+from sqlalchemy import func, insert, select
 from sqlalchemy.orm import Session
 
 from app import models as m
@@ -33,12 +33,18 @@ from model.records import GameSpec
 _rng = random.SystemRandom()
 
 
+def play_row(p: m.Participant, game: GameSpec, study: LoadedStudy, practice: bool, ordinal: int,
+             now: datetime) -> dict:
+    """The columns of a new play of `game` by `p`."""
+    return dict(token=secrets.token_urlsafe(18), study_id=study.id, game_key=game.key,
+                actor=p.external_id, actor_kind=m.HUMAN, participant_id=p.id, practice=practice,
+                ordinal=ordinal, status=m.ASSIGNED, time_limit_s=study.definition.games.time_limit_s,
+                created_at=now, n_moves=0)
+
+
 def new_play(p: m.Participant, game: GameSpec, study: LoadedStudy, practice: bool, ordinal: int,
              now: datetime) -> m.Play:
-    return m.Play(token=secrets.token_urlsafe(18), study_id=study.id, game_key=game.key,
-                  actor=p.external_id, actor_kind=m.HUMAN, participant_id=p.id, practice=practice,
-                  ordinal=ordinal, status=m.ASSIGNED, time_limit_s=study.definition.games.time_limit_s,
-                  created_at=now, n_moves=0)
+    return m.Play(**play_row(p, game, study, practice, ordinal, now))
 
 
 def loads(db: Session, study: LoadedStudy) -> Counter:
@@ -53,14 +59,16 @@ def loads(db: Session, study: LoadedStudy) -> Counter:
 
 
 def lock_study(db: Session, study: LoadedStudy) -> None:
-    """Hold the study's row until the transaction ends (a no-op on SQLite, whose write
-    transactions are already one at a time)."""
-    db.execute(select(m.Study.id).where(m.Study.id == study.id).with_for_update())
+    """Hold the study's row until the transaction ends. Not on SQLite: its write transactions
+    are already one at a time (and it has no row locks: the statement would only cost time)."""
+    if db.get_bind().dialect.name != "sqlite":
+        db.execute(select(m.Study.id).where(m.Study.id == study.id).with_for_update())
 
 
 def assign_scored(db: Session, study: LoadedStudy, p: m.Participant, now: datetime,
-                  rng: random.Random = _rng) -> list[m.Play]:
-    """Give `p` scored games up to the study's mix (all of it at first, the released part on return)."""
+                  rng: random.Random = _rng) -> int:
+    """Give `p` scored games up to the study's mix (all of it at first, the released part on
+    return); how many."""
     lock_study(db, study)
     release_abandoned(db, study, now)
     held = pp.scored_slots(p)
@@ -80,10 +88,12 @@ def assign_scored(db: Session, study: LoadedStudy, p: m.Participant, now: dateti
             seen_areas.add(g.area_id)
     rng.shuffle(chosen)
     start = max((x.ordinal for x in p.plays), default=-1) + 1
-    plays = [new_play(p, g, study, False, start + i, now) for i, g in enumerate(chosen)]
-    p.plays.extend(plays)
-    db.flush()
-    return plays
+    if chosen:
+        # one multi-row INSERT, without building ORM objects for them (the unit of work's flush of
+        # 12 new plays was a third of a scored assignment's time); p.plays is read again on use
+        db.execute(insert(m.Play), [play_row(p, g, study, False, start + i, now) for i, g in enumerate(chosen)])
+        db.expire(p, ["plays"])
+    return len(chosen)
 
 
 def practice_game(db: Session, study: LoadedStudy, p: m.Participant, rng: random.Random = _rng) -> GameSpec:

@@ -86,7 +86,8 @@ def begin_scored(database: Database, s: LoadedStudy, cookies, now: datetime) -> 
         assignment.lock_study(db, s)
         p = seen(db, s, cookies, now)
         progress.begin_scored(db, s, p, now)
-        return progress.session_view(db, s, p, now)
+        db.flush()             # (the Core session view below reads the rows, not these objects)
+        return next_move.try_session(db, s, cookies, now) or progress.session_view(db, s, p, now)
 
 
 def page_event(database: Database, s: LoadedStudy, cookies, kind: str, game: str | None,

@@ -53,8 +53,9 @@ class PreparedDataset:
     def hash(self) -> str:
         return self.manifest["dataset_hash"]
 
-    @property
+    @cached_property
     def grid(self) -> Grid:
+        # (once: a web study asks for it several times per request, and Grid checks itself)
         return Grid(**self.manifest["grid"])
 
     @property
