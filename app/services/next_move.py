@@ -1,5 +1,5 @@
-"""A game's common requests in SQL Core: its next move, in time, by its own participant (a
-study's most frequent request), and its start (the costliest of the common ones through the ORM).
+"""A study's common requests in SQL Core: a game's next move, in time, by its own participant (a
+study's most frequent request), its start, and the session view between games.
 
 The move. Through the ORM (games.move) it loads a play, its game, moves,
 image tokens, the participant and all their plays as objects and flushes them back: most of a
@@ -120,6 +120,18 @@ class Recent:
 RECENT = Recent()
 
 
+def _secret(cookies: Mapping[str, str], study_id: str) -> str | None:
+    """The study's participant cookie, if it is there and of a sane length (as pp.by_cookie)."""
+    secret = cookies.get(pp.cookie_name(study_id))
+    return secret if secret and len(secret) <= 100 else None
+
+
+def _cookie_is(cookies: Mapping[str, str], study_id: str, cookie_hash: str) -> bool:
+    """Does this browser hold the cookie whose hash is `cookie_hash`?"""
+    secret = _secret(cookies, study_id)
+    return secret is not None and hmac.compare_digest(pp.hash_secret(secret), cookie_hash)
+
+
 def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cookies: Mapping[str, str],
              step: int, action: int, reaction_ms: float | None, now: datetime) -> tuple[dict[str, Any], tuple] | None:
     """Play the move and return the game view and what to `RECENT.put` once the move is
@@ -132,8 +144,7 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
         return None
     if g.deadline_at is not None and now >= g.deadline_at:
         return None
-    secret = cookies.get(pp.cookie_name(g.study_id))
-    if not secret or len(secret) > 100 or not hmac.compare_digest(pp.hash_secret(secret), g.cookie_hash):
+    if not _cookie_is(cookies, g.study_id, g.cookie_hash):
         return None
     s = study_of[g.study_id]
     known = RECENT.get(g.token, g.n_moves)
@@ -199,14 +210,11 @@ def try_start(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cook
     g = conn.execute(_TO_START, {"token": token}).first()
     if g is None or g.study_id not in study_of or g.status != m.ASSIGNED or g.state not in pp.ACTIVE:
         return None       # (a participant back after a timeout is restored by presence.touch)
-    secret = cookies.get(pp.cookie_name(g.study_id))
-    if not secret or len(secret) > 100 or not hmac.compare_digest(pp.hash_secret(secret), g.cookie_hash):
+    if not _cookie_is(cookies, g.study_id, g.cookie_hash):
         return None
     plays = conn.execute(_PLAYS, {"person": g.participant_id}).all()
     if any(x.status == m.STARTED for x in plays):
         return None       # another game running (perhaps past its deadline): progress.current's case
-    # progress.current: the next scored game by ordinal once the scored games have begun, else
-    # the first practice game
     nxt = _next_game(plays, g.state)
     if nxt is None or nxt.id != g.id:
         return None
@@ -250,8 +258,8 @@ def _next_game(plays, state: str):
 def try_session(db: Session, study: LoadedStudy, cookies: Mapping[str, str], now: datetime) -> dict[str, Any] | None:
     """progress.session_view while no game of the participant is running, or None (nothing
     written): no or an unknown cookie, a game running, a participant back after a timeout."""
-    secret = cookies.get(pp.cookie_name(study.id))
-    if not secret or len(secret) > 100:
+    secret = _secret(cookies, study.id)
+    if secret is None:
         return None
     conn = db.connection()
     p = conn.execute(_PERSON, {"hash": pp.hash_secret(secret), "study": study.id}).first()
