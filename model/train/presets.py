@@ -65,9 +65,11 @@ POINTS: tuple[Point, ...] = (
           "simple", "simple reward: +3 on reaching the goal, -1 otherwise; the text found it best",
           "per_step_goal", f"{RUN_CONFIG}: RL_reward_step = -1 on every move, RL_reward_goal = 3 added to it on "
                            "the move that reaches the goal, RL_reward_failed = 0 (utils/agent_utils.py, get_reward)",
-          "validation, 12,000-step schedule, 4 flips: per_step 76.0 % (`airloc-12k.pt`), simple 77.2 % "
-          "(`airloc-reward-simple.pt`), complex 76.5 %; test 69.3 / 68.2 / 71.6 %, within noise "
-          "(docs/training.md, docs/results/dubai-test.md). per_step_goal not measured"),
+          "validation, 12,000-step schedule, 5 training seeds each, dense games: simple 72.9 ± 1.9 % against "
+          "per_step 75.7 ± 0.9 %, -2.8 points (95% CI -5.0 to -1.4), fixed list 73.5 ± 2.5 against 73.6 ± 2.6 "
+          "(docs/results/ablations-val.md, \"Seeds\"); seed 0 alone: 4 flips per_step 76.0 %, simple 77.2 %, "
+          "complex 76.5 %; test 69.3 / 68.2 / 71.6 % (docs/training.md, docs/results/dubai-test.md). "
+          "per_step_goal not measured"),
     Point("agent", "lr",
           1e-4, "Adam, learning rate 1e-4",
           1e-4, f"{RUN_CONFIG}: RL_learning_rate = 1e-4, Adam (training/train_agent.py)",
