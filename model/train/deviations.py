@@ -111,9 +111,10 @@ def render() -> str:
         "text describes as the project's review (issue 10) lists them; where the text leaves something open",
         "(d in 1/100^(2i/d)) the source line says how it is read here. Measured effects are on the validation split",
         "where a committed checkpoint measures them (then the test split and the dense protocol, with their",
-        "sources); the ablations are single seeds of the 12,000-step schedule, and seeds of the main schedule",
-        "differ by sd 2.2 points (5 seeds) on the fixed test list (docs/results/dubai-test.md), so differences of a few",
-        "points are within noise.",
+        "sources). The default agent schedule is the 12,000-step one the ablations are measured against; where",
+        "an effect names 5 training seeds it is a mean over seeds, otherwise it is one seed, and seeds of the main",
+        "schedule differ by sd 2.2 points (5 seeds) on the fixed test list (docs/results/dubai-test.md), so",
+        "single-seed differences of a few points are within noise.",
         "",
         "| Trainer | Setting, option | Default | Committed | The text (`--preset thesis`) | "
         "The authors' code (`--preset authors-code`) | Measured effect |",

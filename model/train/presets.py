@@ -67,19 +67,20 @@ POINTS: tuple[Point, ...] = (
                            "the move that reaches the goal, RL_reward_failed = 0 (utils/agent_utils.py, get_reward)",
           "validation, 12,000-step schedule, 5 training seeds each, dense games: simple 72.9 ± 1.9 % against "
           "per_step 75.7 ± 0.9 %, -2.8 points (95% CI -5.0 to -1.4), fixed list 73.5 ± 2.5 against 73.6 ± 2.6 "
-          "(docs/results/ablations-val.md, \"Seeds\"); seed 0 alone: 4 flips per_step 76.0 %, simple 77.2 %, "
+          "(docs/results/ablations-val.md, \"Seeds\"), why per_step is the default; seed 0 alone: 4 flips per_step 76.0 %, simple 77.2 %, "
           "complex 76.5 %; test 69.3 / 68.2 / 71.6 % (docs/training.md, docs/results/dubai-test.md). "
           "per_step_goal not measured"),
     Point("agent", "lr",
           1e-4, "Adam, learning rate 1e-4",
           1e-4, f"{RUN_CONFIG}: RL_learning_rate = 1e-4, Adam (training/train_agent.py)",
           "validation (4 flips) after 1,000 / 2,000 / 4,000 steps, per_step reward: 61.3 / 65.1 / 68.0 % at "
-          "1e-4, 66.3 / 68.5 / 73.7 % at 1e-3 (docs/training.md, \"The schedule\"); why every committed agent "
-          "uses 1e-3"),
+          "1e-4, 66.3 / 68.5 / 73.7 % at 1e-3 (docs/training.md, \"The schedule\"); why the default and every "
+          "committed agent use 1e-3"),
     Point("agent", "lr_drop",
           1.0, "one learning rate throughout",
           1.0, "training/train_agent.py steps Adam at RL_learning_rate throughout; no schedule",
-          "not measured on its own (it comes with lr 1e-3 in the committed runs)"),
+          "not measured on its own (it comes with lr 1e-3 in the default and the committed runs: a 10x drop "
+          "after 75 % of the steps, 80 % in the 30,000-step schedule)"),
     Point("agent", "position_freq",
           "power", "position encoding frequencies 1/100^(2i/d); here d = 128, the width of one axis's code",
           "exp", "frequency exp(-0.01 j) for even column j of each axis's 128 values (WEIGHTS.md section 3)",

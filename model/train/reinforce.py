@@ -61,15 +61,18 @@ class ReinforceArgs:
     preset: Literal["default", "thesis", "authors-code"] = "default"
     """the defaults to start from: the product's, the text's, or the authors' released code's
     (model/train/presets.py, docs/deviations.md); flags given explicitly win over it"""
-    reward: Literal["simple", "complex", "per_step", "per_step_goal"] = "simple"
+    # The defaults are the 12,000-step schedule that every ablation is measured against
+    # (docs/results/ablations-val.md): per_step and lr 1e-3 measured better on validation than
+    # the text's simple reward and lr 1e-4 (docs/deviations.md); --preset thesis gives those.
+    reward: Literal["simple", "complex", "per_step", "per_step_goal"] = "per_step"
     """reward scheme (model/env/rewards.py)"""
-    iters: int = 6000
+    iters: int = 12000
     """REINFORCE iterations (one Adam step each)"""
     batch: int = 64
     """episodes per iteration"""
-    lr: float = 1e-4
+    lr: float = 1e-3
     """Adam learning rate"""
-    lr_drop: float = 1.0
+    lr_drop: float = 0.75
     """after this fraction of --iters the learning rate drops 10x (1: never)"""
     gamma: float = 0.9
     """discount"""

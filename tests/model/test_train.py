@@ -248,7 +248,7 @@ def test_resume_equals_uninterrupted_run(smooth_dataset, tmp_path):
 
 
 def _agent_args(ds, emb, tmp_path, name, **kw):
-    base = dict(iters=40, batch=32, lr=1e-3, val_every=20, save_every=20, threads=1, val_flips=1,
+    base = dict(iters=40, batch=32, lr=1e-3, lr_drop=1.0, val_every=20, save_every=20, threads=1, val_flips=1,
                 run=str(tmp_path / name), cache_dir=str(tmp_path / "cache"))
     return reinforce.ReinforceArgs(str(ds.path), str(emb), **{**base, **kw})
 
