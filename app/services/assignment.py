@@ -59,10 +59,27 @@ def loads(db: Session, study: LoadedStudy) -> Counter:
 
 
 def lock_study(db: Session, study: LoadedStudy) -> None:
-    """Hold the study's row until the transaction ends. Not on SQLite: its write transactions
-    are already one at a time (and it has no row locks: the statement would only cost time)."""
-    if db.get_bind().dialect.name != "sqlite":
+    """Hold the study's row until the transaction ends; once per transaction (a caller that must
+    lock before it writes anything else, as game_api.begin_scored, can call it first, and
+    `assign_scored` after it costs nothing). Not on SQLite: its write transactions are already
+    one at a time (and it has no row locks: the statement would only cost time)."""
+    if db.get_bind().dialect.name == "sqlite":
+        return
+    held = _locked_studies(db)
+    if study.id not in held:
         db.execute(select(m.Study.id).where(m.Study.id == study.id).with_for_update())
+        held.add(study.id)
+
+
+def _locked_studies(db: Session) -> set[str]:
+    """The studies whose row the session's current transaction has locked (a set kept with the
+    transaction it belongs to: a later transaction of the same session starts empty)."""
+    db.connection()                       # (begins the transaction if none is open yet)
+    tx = db.get_transaction()
+    mark = db.info.get("study_locks")
+    if mark is None or mark[0] is not tx:
+        mark = db.info["study_locks"] = (tx, set())
+    return mark[1]
 
 
 def assign_scored(db: Session, study: LoadedStudy, p: m.Participant, now: datetime,

@@ -85,7 +85,7 @@ def _pilot(db: Session, s: LoadedStudy, params) -> tuple[bool, Outcome | None]:
 
 
 def _current(db: Session, s: LoadedStudy, cookies: Mapping[str, str], now: datetime) -> m.Participant | None:
-    p = pp.by_cookie(db, s.id, cookies.get(pp.cookie_name(s.id)))
+    p = pp.by_cookie(db, s.id, cookies)
     if p is not None:
         presence.touch(db, s, p, now)
     return p

@@ -7,7 +7,6 @@ answers only to the browser of the participant it belongs to.
 
 from __future__ import annotations
 
-import hmac
 from datetime import datetime
 from typing import Any, Mapping
 
@@ -24,7 +23,7 @@ from app.services.studies import LoadedStudy
 
 
 def participant(db: Session, s: LoadedStudy, cookies: Mapping[str, str]) -> m.Participant:
-    p = pp.by_cookie(db, s.id, cookies.get(pp.cookie_name(s.id)))
+    p = pp.by_cookie(db, s.id, cookies)
     if p is None:
         raise ApiError(401, "no_session", f"no participant session for study {s.id!r} in this browser; "
                                           f"open the study link again")
@@ -51,7 +50,7 @@ def own_play(db: Session, studies: Mapping[str, LoadedStudy], token: str,
     if play is None or play.study_id not in studies:
         raise not_found("no such game")
     s = studies[play.study_id]
-    p = pp.by_cookie(db, s.id, cookies.get(pp.cookie_name(s.id)))
+    p = pp.by_cookie(db, s.id, cookies)
     if p is None:
         raise ApiError(401, "no_session", "no participant session in this browser; open the study link again")
     if play.participant_id != p.id:
@@ -180,9 +179,8 @@ def patch_png(database: Database, studies, token: str, cookies) -> bytes:
             .where(m.PatchToken.token == token)).first()
     if row is None or row.study_id not in studies:
         raise not_found("no such image")
-    secret = cookies.get(pp.cookie_name(row.study_id))
-    if not secret or len(secret) > 100:
+    if pp.secret_in(cookies, row.study_id) is None:
         raise ApiError(401, "no_session", "no participant session in this browser; open the study link again")
-    if not hmac.compare_digest(pp.hash_secret(secret), row.cookie_hash):
+    if not pp.holds(cookies, row.study_id, row.cookie_hash):
         raise ApiError(403, "not_your_game", "this game belongs to another participant")
     return studies[row.study_id].images.png(row.area_id, (row.row, row.col))

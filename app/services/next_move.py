@@ -34,7 +34,6 @@ view to progress.session_view, which may have to end that game first.
 
 from __future__ import annotations
 
-import hmac
 import secrets
 import threading
 from collections import OrderedDict, namedtuple
@@ -120,18 +119,6 @@ class Recent:
 RECENT = Recent()
 
 
-def _secret(cookies: Mapping[str, str], study_id: str) -> str | None:
-    """The study's participant cookie, if it is there and of a sane length (as pp.by_cookie)."""
-    secret = cookies.get(pp.cookie_name(study_id))
-    return secret if secret and len(secret) <= 100 else None
-
-
-def _cookie_is(cookies: Mapping[str, str], study_id: str, cookie_hash: str) -> bool:
-    """Does this browser hold the cookie whose hash is `cookie_hash`?"""
-    secret = _secret(cookies, study_id)
-    return secret is not None and hmac.compare_digest(pp.hash_secret(secret), cookie_hash)
-
-
 def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cookies: Mapping[str, str],
              step: int, action: int, reaction_ms: float | None, now: datetime) -> tuple[dict[str, Any], tuple] | None:
     """Play the move and return the game view and what to `RECENT.put` once the move is
@@ -144,7 +131,7 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
         return None
     if g.deadline_at is not None and now >= g.deadline_at:
         return None
-    if not _cookie_is(cookies, g.study_id, g.cookie_hash):
+    if not pp.holds(cookies, g.study_id, g.cookie_hash):
         return None
     s = study_of[g.study_id]
     known = RECENT.get(g.token, g.n_moves)
@@ -210,7 +197,7 @@ def try_start(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cook
     g = conn.execute(_TO_START, {"token": token}).first()
     if g is None or g.study_id not in study_of or g.status != m.ASSIGNED or g.state not in pp.ACTIVE:
         return None       # (a participant back after a timeout is restored by presence.touch)
-    if not _cookie_is(cookies, g.study_id, g.cookie_hash):
+    if not pp.holds(cookies, g.study_id, g.cookie_hash):
         return None
     plays = conn.execute(_PLAYS, {"person": g.participant_id}).all()
     if any(x.status == m.STARTED for x in plays):
@@ -258,7 +245,7 @@ def _next_game(plays, state: str):
 def try_session(db: Session, study: LoadedStudy, cookies: Mapping[str, str], now: datetime) -> dict[str, Any] | None:
     """progress.session_view while no game of the participant is running, or None (nothing
     written): no or an unknown cookie, a game running, a participant back after a timeout."""
-    secret = _secret(cookies, study.id)
+    secret = pp.secret_in(cookies, study.id)
     if secret is None:
         return None
     conn = db.connection()

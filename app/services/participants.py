@@ -12,6 +12,7 @@ import hmac
 import re
 import secrets
 from dataclasses import dataclass
+from typing import Mapping
 from datetime import datetime, timedelta
 
 from sqlalchemy import select
@@ -74,8 +75,25 @@ def cookie_name(study_id: str) -> str:
     return f"airloc_{study_id}"
 
 
-def by_cookie(db: Session, study_id: str, secret: str | None) -> m.Participant | None:
-    if not secret or len(secret) > 100:
+MAX_SECRET = 100     # the secrets issued are 43 characters; a longer cookie is not hashed or looked up
+
+
+def secret_in(cookies: Mapping[str, str], study_id: str) -> str | None:
+    """The study's participant cookie among a request's cookies, if it is there and of a sane length."""
+    secret = cookies.get(cookie_name(study_id))
+    return secret if secret and len(secret) <= MAX_SECRET else None
+
+
+def holds(cookies: Mapping[str, str], study_id: str, cookie_hash: str) -> bool:
+    """Does this browser hold the study's cookie whose hash is `cookie_hash`? (constant time)"""
+    secret = secret_in(cookies, study_id)
+    return secret is not None and hmac.compare_digest(hash_secret(secret), cookie_hash)
+
+
+def by_cookie(db: Session, study_id: str, cookies: Mapping[str, str]) -> m.Participant | None:
+    """The participant of this browser in the study, or None."""
+    secret = secret_in(cookies, study_id)
+    if secret is None:
         return None
     p = db.scalar(select(m.Participant).where(m.Participant.cookie_hash == hash_secret(secret)))
     return p if p is not None and p.study_id == study_id else None

@@ -125,3 +125,28 @@ def test_concurrent_joins_do_not_take_the_same_game(env):
     assert not errors
     keys = [k for r in results.values() for k in r]
     assert len(keys) == 24 and len(set(keys)) == 24
+
+
+def test_the_study_row_is_locked_once_per_transaction(tmp_path):
+    """On PostgreSQL `lock_study` runs its SELECT ... FOR UPDATE once per transaction however
+    often it is called (game_api.begin_scored locks before anything else, assign_scored again),
+    and again in the session's next transaction."""
+    from sqlalchemy import event
+
+    from pgtest import postgres_url
+    engine = make_engine(postgres_url())
+    init_schema(engine)
+    locks = []
+    event.listen(engine, "before_cursor_execute",
+                 lambda conn, cur, stmt, *a: locks.append(stmt) if "FOR UPDATE" in stmt else None)
+    study = type("S", (), {"id": "s"})()
+    with session_factory(engine)() as db:
+        for _ in range(3):
+            assignment.lock_study(db, study)
+        assert len(locks) == 1
+        db.commit()
+        assignment.lock_study(db, study)
+        assignment.lock_study(db, type("S", (), {"id": "t"})())
+        assert len(locks) == 3
+        db.rollback()
+    engine.dispose()
