@@ -66,8 +66,9 @@ POINTS: tuple[Point, ...] = (
           "per_step_goal", f"{RUN_CONFIG}: RL_reward_step = -1 on every move, RL_reward_goal = 3 added to it on "
                            "the move that reaches the goal, RL_reward_failed = 0 (utils/agent_utils.py, get_reward)",
           "validation, 12,000-step schedule, 5 training seeds each, dense games: simple 72.9 ± 1.9 % against "
-          "per_step 75.7 ± 0.9 %, -2.8 points (95% CI -5.0 to -1.4), fixed list 73.5 ± 2.5 against 73.6 ± 2.6 "
-          "(docs/results/ablations-val.md, \"Seeds\"), why per_step is the default; seed 0 alone: 4 flips per_step 76.0 %, simple 77.2 %, "
+          "per_step 75.7 ± 0.9 %, -2.8 points (95% CI -5.0 to -1.4), fixed list 73.5 ± 2.5 against 73.6 ± 2.6; "
+          "complex 74.7 ± 1.1 % dense, -1.0 points (-3.4 to +0.5) (docs/results/ablations-val.md, \"Seeds\"), why per_step "
+          "is the default; seed 0 alone: 4 flips per_step 76.0 %, simple 77.2 %, "
           "complex 76.5 %; test 69.3 / 68.2 / 71.6 % (docs/training.md, docs/results/dubai-test.md). "
           "per_step_goal not measured"),
     Point("agent", "lr",
