@@ -191,8 +191,11 @@ def create_app(settings: Settings | None = None, clock: Callable[[], datetime] =
     app.state.engine, app.state.runner, app.state.templates = database.engine, runner, templates
     app.state.worker = worker
 
+    # The game API (its moves are three requests in four of a study) goes on the app's own router,
+    # first: behind `include_router`, FastAPI 0.168 matches each request through one more layer of
+    # wrappers, 0.3 of a move's 3.5 ms in-process (docs/study.md, "Seventh round").
+    app.router.routes.extend(game.router.routes)
     app.include_router(participant.router)
-    app.include_router(game.router)
     app.include_router(researcher.router)
     app.include_router(agents.router)
     app.mount("/static", StaticFiles(directory=str(STATIC)), name="static")

@@ -1,0 +1,182 @@
+"""Where a request's time goes in one process: the web app called as an ASGI app (no socket, no
+uvicorn), one simulated participant after another through the whole study (entry link, consent,
+instructions, game page, a practice game, every scored game, a static file), each request
+timed whole and inside the service call its route makes (app/services/entry.py, game_api.py).
+What is outside the service is the rest: routing, dependencies, body and response models, the
+thread hop, the middleware, and a page's template. Prints JSON: per request kind, n and the mean
+ms whole, in the service and outside it; `arrival_ms`, one of each request up to the scored games.
+
+    python benchmarks/request_cost.py [--participants 30] [--games 12]
+
+Sequential, so each time is the request's own cost without queueing (on an idle machine, about
+its CPU time). It answers "what would make the arrival cheaper", which benchmarks/web_load.py
+(real HTTP, many participants at once) cannot: there each request's latency is mostly waiting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import random
+import sys
+import tempfile
+import time
+import warnings
+from collections import Counter, defaultdict
+from pathlib import Path
+from urllib.parse import urlencode
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))       # the tests' helpers: a small generated dataset, a study file
+warnings.filterwarnings("ignore")
+
+STUDY = "cost"
+# request kind -> the service call its route makes (module in app/services, function)
+SERVICE_OF = {"entry": ("entry", "entry"), "consent": ("entry", "consent"), "instructions": ("entry", "page"),
+              "game page": ("entry", "play_page"), "practice": ("game_api", "new_practice"),
+              "start": ("game_api", "start"), "goal image": ("game_api", "patch_png"), "move": ("game_api", "move"),
+              "scored": ("game_api", "begin_scored"), "session": ("game_api", "session_view")}
+
+
+class Client:
+    """One browser: its cookies, and every request timed into `whole`."""
+
+    def __init__(self, app, whole: defaultdict, count: Counter):
+        self.app, self.whole, self.count, self.cookies = app, whole, count, {}
+
+    async def __call__(self, kind: str, method: str, path: str, json_body=None, form=None) -> dict:
+        headers = [(b"host", b"bench")]
+        if self.cookies:
+            headers.append((b"cookie", "; ".join(f"{k}={v}" for k, v in self.cookies.items()).encode()))
+        body = b""
+        if form is not None:
+            body = urlencode(form).encode()
+            headers.append((b"content-type", b"application/x-www-form-urlencoded"))
+        elif json_body is not None:
+            body = json.dumps(json_body).encode()
+            headers.append((b"content-type", b"application/json"))
+        headers.append((b"content-length", str(len(body)).encode()))
+        p, _, q = path.partition("?")
+        scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": method,
+                 "scheme": "http", "path": p, "raw_path": p.encode(), "query_string": q.encode(),
+                 "headers": headers, "client": ("127.0.0.1", 40000), "server": ("bench", 80)}
+        sent = False
+
+        async def receive():
+            nonlocal sent
+            if not sent:
+                sent = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            await asyncio.Event().wait()          # (the client never disconnects)
+
+        out = {"status": 0, "body": b""}
+
+        async def send(msg):
+            if msg["type"] == "http.response.start":
+                out["status"] = msg["status"]
+                for k, v in msg.get("headers", []):
+                    if k == b"set-cookie":
+                        name, _, value = v.decode().split(";")[0].partition("=")
+                        self.cookies[name] = value
+            elif msg["type"] == "http.response.body":
+                out["body"] += msg.get("body", b"")
+
+        t0 = time.perf_counter()
+        await self.app(scope, receive, send)
+        self.whole[kind] += time.perf_counter() - t0
+        self.count[kind] += 1
+        if out["status"] >= 400:
+            raise RuntimeError(f"{method} {path}: {out['status']} {out['body'][:200]!r}")
+        ctype_json = out["body"][:1] in (b"{", b"[")
+        return json.loads(out["body"]) if ctype_json else {}
+
+
+async def participant(c: Client, i: int, rng: random.Random) -> None:
+    who = f"bench-{i:04d}"
+    await c("entry", "GET", f"/s/{STUDY}?participant={who}")
+    await c("consent", "POST", f"/s/{STUDY}/consent", form={"decision": "accept", "participant": who})
+    await c("instructions", "GET", f"/s/{STUDY}/instructions")
+    await c("game page", "GET", f"/s/{STUDY}/play")
+
+    async def play(token: str) -> None:
+        g = await c("start", "POST", f"/api/games/{token}/start", json_body={})
+        await c("goal image", "GET", g["goal_image"])
+        while g["status"] == "playing":
+            g = await c("move", "POST", f"/api/games/{g['game']}/moves",
+                        json_body={"step": g["moves_made"], "action": rng.randrange(8), "reaction_ms": 900})
+
+    await play((await c("practice", "POST", f"/api/s/{STUDY}/practice", json_body={}))["game"])
+    r = await c("scored", "POST", f"/api/s/{STUDY}/scored", json_body={})
+    while r.get("current"):
+        await play(r["current"]["game"])
+        r = await c("session", "GET", f"/api/s/{STUDY}/session")
+    await c("static file", "GET", "/static/css/app.css")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--participants", type=int, default=30)
+    ap.add_argument("--games", type=int, default=12, help="scored games per participant")
+    a = ap.parse_args()
+
+    import importlib
+    import threading
+
+    from app.main import create_app
+    from app.settings import Settings
+    from helpers import build_test_dataset, study_toml
+
+    tmp = Path(tempfile.mkdtemp(prefix="airloc-cost-"))
+    ds = build_test_dataset(tmp / "data", sizes=((1520, 1010),) * 6, fractions=(0.34, 0.33, 0.33))
+    per = {d: a.games // 4 + (d <= a.games % 4) for d in (1, 2, 3, 4)}
+    study = tmp / "cost.toml"
+    study.write_text(study_toml(ds.path, STUDY, per_difficulty=per, time_limit_s=600))
+    os.environ.setdefault("AIRLOC_RESEARCHER_PASSWORD", "request cost benchmark")
+    app = create_app(Settings(database_url=f"sqlite:///{tmp / 'cost.sqlite'}", studies=[study]))
+
+    inside: defaultdict = defaultdict(float)
+    depth = threading.local()             # only the outermost call counts (play_page calls page)
+    for module, name in set(SERVICE_OF.values()):
+        mod = importlib.import_module(f"app.services.{module}")
+        real = getattr(mod, name)
+
+        def timed(*args, _real=real, _key=(module, name), **kw):
+            outer = getattr(depth, "n", 0) == 0
+            depth.n = getattr(depth, "n", 0) + 1
+            t0 = time.perf_counter()
+            try:
+                return _real(*args, **kw)
+            finally:
+                depth.n -= 1
+                if outer:
+                    inside[_key] += time.perf_counter() - t0
+        setattr(mod, name, timed)         # the routes look the function up in its module at request time
+
+    whole: defaultdict = defaultdict(float)
+    count: Counter = Counter()
+
+    async def run() -> None:
+        rng = random.Random(0)
+        async with app.router.lifespan_context(app):
+            for i in range(a.participants):
+                await participant(Client(app, whole, count), i, rng)
+
+    t0 = time.perf_counter()
+    asyncio.run(run())
+    out = {"participants": a.participants, "scored_games": a.games, "wall_s": round(time.perf_counter() - t0, 1),
+           "load_average": [round(x, 2) for x in os.getloadavg()], "python": sys.version.split()[0], "requests": {}}
+    for kind, n in count.items():
+        svc = inside[SERVICE_OF[kind]] if kind in SERVICE_OF else 0.0     # (a static file has no service)
+        out["requests"][kind] = {"n": n, "mean_ms": round(1000 * whole[kind] / n, 2),
+                                 "service_ms": round(1000 * svc / n, 2) if kind in SERVICE_OF else None,
+                                 "outside_ms": round(1000 * (whole[kind] - svc) / n, 2)}
+    arrival = ("entry", "consent", "instructions", "game page", "practice", "start", "goal image", "scored")
+    out["arrival_ms"] = round(sum(out["requests"][k]["mean_ms"] for k in arrival if k in out["requests"]), 1)
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
