@@ -4,7 +4,9 @@ instructions, game page, a practice game, every scored game, a static file), eac
 timed whole and inside the service call its route makes (app/services/entry.py, game_api.py).
 What is outside the service is the rest: routing, dependencies, body and response models, the
 thread hop, the middleware, and a page's template. Prints JSON: per request kind, n and the mean
-ms whole, in the service and outside it; `arrival_ms`, one of each request up to the scored games.
+ms whole, in the service and outside it, and in write transactions (`write_ms`: on SQLite the
+time the request held the process's write lock, which every other write waits for; the queue of
+a launch is there); `arrival_ms`, one of each request up to the scored games.
 
     python benchmarks/request_cost.py [--participants 30] [--games 12]
 
@@ -32,8 +34,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))       # the tests' helpers: a small generated dataset, a study file
 warnings.filterwarnings("ignore")
+from machine import python_probe_ms  # noqa: E402  (benchmarks/machine.py, beside this file)
 
 STUDY = "cost"
+CURRENT = [""]          # the request kind being timed (one request at a time)
 # request kind -> the service call its route makes (module in app/services, function)
 SERVICE_OF = {"entry": ("entry", "entry"), "consent": ("entry", "consent"), "instructions": ("entry", "page"),
               "game page": ("entry", "play_page"), "practice": ("game_api", "new_practice"),
@@ -85,6 +89,7 @@ class Client:
                 out["body"] += msg.get("body", b"")
 
         t0 = time.perf_counter()
+        CURRENT[0] = kind
         await self.app(scope, receive, send)
         self.whole[kind] += time.perf_counter() - t0
         self.count[kind] += 1
@@ -155,6 +160,23 @@ def main() -> None:
                     inside[_key] += time.perf_counter() - t0
         setattr(mod, name, timed)         # the routes look the function up in its module at request time
 
+    from contextlib import contextmanager
+
+    from app.db import Database
+
+    held: defaultdict = defaultdict(float)
+    real_write = Database.write
+
+    @contextmanager
+    def write(self):
+        t0 = time.perf_counter()
+        try:
+            with real_write(self) as db:
+                yield db
+        finally:
+            held[CURRENT[0]] += time.perf_counter() - t0
+    Database.write = write
+
     whole: defaultdict = defaultdict(float)
     count: Counter = Counter()
 
@@ -164,17 +186,22 @@ def main() -> None:
             for i in range(a.participants):
                 await participant(Client(app, whole, count), i, rng)
 
+    probe_before = python_probe_ms()
     t0 = time.perf_counter()
     asyncio.run(run())
     out = {"participants": a.participants, "scored_games": a.games, "wall_s": round(time.perf_counter() - t0, 1),
-           "load_average": [round(x, 2) for x in os.getloadavg()], "python": sys.version.split()[0], "requests": {}}
+           "load_average": [round(x, 2) for x in os.getloadavg()], "python": sys.version.split()[0],
+           "python_probe_ms": {"before": probe_before, "after": python_probe_ms()},   # (benchmarks/machine.py)
+           "requests": {}}
     for kind, n in count.items():
         svc = inside[SERVICE_OF[kind]] if kind in SERVICE_OF else 0.0     # (a static file has no service)
         out["requests"][kind] = {"n": n, "mean_ms": round(1000 * whole[kind] / n, 2),
                                  "service_ms": round(1000 * svc / n, 2) if kind in SERVICE_OF else None,
-                                 "outside_ms": round(1000 * (whole[kind] - svc) / n, 2)}
+                                 "outside_ms": round(1000 * (whole[kind] - svc) / n, 2),
+                                 "write_ms": round(1000 * held[kind] / n, 2)}
     arrival = ("entry", "consent", "instructions", "game page", "practice", "start", "goal image", "scored")
     out["arrival_ms"] = round(sum(out["requests"][k]["mean_ms"] for k in arrival if k in out["requests"]), 1)
+    out["arrival_write_ms"] = round(sum(out["requests"][k]["write_ms"] for k in arrival if k in out["requests"]), 1)
     print(json.dumps(out, indent=1))
 
 

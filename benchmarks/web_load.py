@@ -35,6 +35,7 @@ import httpx
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+from machine import python_probe_ms  # noqa: E402  (benchmarks/machine.py, beside this file)
 
 STUDY = "load"
 
@@ -279,6 +280,7 @@ def main() -> None:
         postmaster = int((pgtest._cluster["data"] / "postmaster.pid").read_text().split()[0])
     else:
         postmaster = None
+    probe_before = python_probe_ms()
     with tempfile.TemporaryDirectory() as tmp:
         proc = worker = None
         if args.url:
@@ -319,6 +321,7 @@ def main() -> None:
                         p.kill()
                         stopped.append(False)
         stored = stored_moves(db) if db else None
+        probe_after = python_probe_ms()
         text = (Path(tmp) / "server.log").read_text() if not args.url else ""
         server_log = "\n".join([x for x in text.splitlines() if re.search(r"died|[Kk]ill|[Ss]tart|Waiting|Error", x)][-30:]
                                + ["...", text[-2000:]]) if text else ""
@@ -344,6 +347,8 @@ def main() -> None:
         "sigterm_stopped_server": all(stopped) if stopped else None,
         "loadavg_before": [round(x, 2) for x in load_before], "loadavg_after": [round(x, 2) for x in load_after],
         "cpus": os.cpu_count(),
+        # this machine's speed before and after (benchmarks/machine.py): compare runs by it
+        "python_probe_ms": {"before": probe_before, "after": probe_after},
     }
     if out["errors"] and server_log:
         out["server_log_tail"] = server_log

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Mapping
+from typing import Callable, Mapping, TypeVar
 
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
@@ -29,6 +29,8 @@ from app.services import participants as pp
 from app.services import presence
 from app.services import survey
 from app.services.studies import LoadedStudy
+
+T = TypeVar("T")
 
 
 @dataclass
@@ -91,17 +93,30 @@ def _current(db: Session, s: LoadedStudy, cookies: Mapping[str, str], now: datet
     return p
 
 
+def _seen_by(database: Database, s: LoadedStudy, cookies: Mapping[str, str], now: datetime,
+             step: Callable[[Session, m.Participant | None], T]) -> T:
+    """`step(db, p)` for the participant of this browser (None if none), seen now. `step` only
+    reads. In a read transaction when seeing them writes nothing (`presence.touch` writes at most
+    every TOUCH_EVERY: most page views), else in a write transaction: a page view then does not
+    hold the write lock that every move waits for (on SQLite, one at a time per process)."""
+    with database.read() as db:
+        p = pp.by_cookie(db, s.id, cookies)
+        if p is None or not presence.due(p, now):
+            return step(db, p)
+    with database.write() as db:
+        return step(db, _current(db, s, cookies, now))
+
+
 def _is_closed(db: Session, s: LoadedStudy) -> bool:
     row = db.get(m.Study, s.id)
     return row is not None and not row.is_open
 
 
-def _gate(db: Session, s: LoadedStudy, cookies, who: pp.Identity, params, now: datetime
+def _gate(db: Session, s: LoadedStudy, p: m.Participant | None, who: pp.Identity, params
           ) -> tuple[bool, Outcome | None]:
-    """Whether this browser may join now: (pilot run?, where to send it instead, if anywhere).
-    A browser that has joined goes on; a known id without this browser's cookie must resume
-    with its code; a closed study takes only pilots."""
-    p = _current(db, s, cookies, now)
+    """Whether this browser (its participant `p`, if any) may join now: (pilot run?, where to
+    send it instead, if anywhere). A browser that has joined goes on; a known id without this
+    browser's cookie must resume with its code; a closed study takes only pilots. Only reads."""
     if p is not None and (who.external_id is None or who.external_id == p.external_id):
         return False, Outcome(url=where_next(s, p))
     if who.external_id is not None and pp.by_external_id(db, s.id, who.external_id) is not None:
@@ -119,12 +134,14 @@ def entry(database: Database, s: LoadedStudy, cookies, params, now: datetime) ->
         who = pp.identity_from(params)
     except ValueError as e:
         return _invalid(e)
-    with database.write() as db:
-        pilot, stop = _gate(db, s, cookies, who, params, now)
+    def gate(db: Session, p: m.Participant | None) -> Outcome:
+        pilot, stop = _gate(db, s, p, who, params)
         if stop is not None:
             return stop
         fields = who.form_fields() | ({"pilot": params.get("pilot")} if pilot else {})
         return Outcome(page="consent", identity=fields)
+
+    return _seen_by(database, s, cookies, now, gate)
 
 
 def consent(database: Database, s: LoadedStudy, cookies, form, now: datetime, user_agent: str | None) -> Outcome:
@@ -142,7 +159,7 @@ def consent(database: Database, s: LoadedStudy, cookies, form, now: datetime, us
         return _invalid(e)
     try:
         with database.write() as db:
-            pilot, stop = _gate(db, s, cookies, who, form, now)
+            pilot, stop = _gate(db, s, _current(db, s, cookies, now), who, form)
             if stop is not None:
                 return stop
             p, secret, _ = pp.consent(db, s, who, now, user_agent, pilot=pilot)
@@ -176,8 +193,7 @@ def page(database: Database, s: LoadedStudy, cookies, now: datetime, want: str |
     """A page of the study for the participant of this browser (`want`: the state it needs).
     `not_while_playing`: a page that is no place to be while a game's clock runs (Back from the
     game to the instructions): the game page instead."""
-    with database.write() as db:
-        p = _current(db, s, cookies, now)
+    def show(db: Session, p: m.Participant | None) -> Outcome:
         if p is None:
             return Outcome(url=f"/s/{s.id}")
         if want is not None and p.state != want:
@@ -187,6 +203,8 @@ def page(database: Database, s: LoadedStudy, cookies, now: datetime, want: str |
         if not_while_playing and any(x.status == m.STARTED for x in p.plays):
             return Outcome(url=f"/s/{s.id}/play")
         return Outcome(participant=p)
+
+    return _seen_by(database, s, cookies, now, show)
 
 
 def done_page(database: Database, s: LoadedStudy, cookies, now: datetime) -> Outcome:

@@ -125,15 +125,15 @@ def start(database: Database, studies, token: str, cookies, now: datetime) -> di
     other case here through the ORM."""
     with database.write() as db:
         fast = next_move.try_start(db, studies, token, cookies, now)
-        if fast is not None:
-            return fast
-        play, s, p = own_play(db, studies, token, cookies)
-        presence.touch(db, s, p, now)
-        pp.require_active(p)
-        if play.status == m.ASSIGNED and progress.current(db, s, p, now) is not play:
-            raise ApiError(409, "not_next", "this is not the game to play now; reload the page")
-        games.start(db, play, s.grid, now)
-        return progress.game_view(db, s, p, play, now)
+        if fast is None:
+            play, s, p = own_play(db, studies, token, cookies)
+            presence.touch(db, s, p, now)
+            pp.require_active(p)
+            if play.status == m.ASSIGNED and progress.current(db, s, p, now) is not play:
+                raise ApiError(409, "not_next", "this is not the game to play now; reload the page")
+            games.start(db, play, s.grid, now)
+            return progress.game_view(db, s, p, play, now)
+    return fast()           # (rendered once committed, outside the write lock)
 
 
 def move(database: Database, studies, token: str, cookies, step: int, action: int, reaction_ms: float | None,
@@ -160,7 +160,7 @@ def move(database: Database, studies, token: str, cookies, step: int, action: in
     if fast is not None:
         view, memo = fast
         next_move.RECENT.put(*memo)         # (committed now)
-        return {**view, "repeated": False}
+        return {**view(), "repeated": False}     # (rendered outside the write lock)
     if refused is None:
         return view
     raise refused

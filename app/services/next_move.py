@@ -38,7 +38,8 @@ import secrets
 import threading
 from collections import OrderedDict, namedtuple
 from datetime import datetime, timedelta
-from typing import Any, Mapping
+from functools import partial
+from typing import Any, Callable, Mapping
 
 from sqlalchemy import bindparam, insert, select, update
 from sqlalchemy.orm import Session
@@ -83,6 +84,11 @@ _SET_PLAY = update(PLAYS).where(P.id == bindparam("b_play"))
 _SET_PERSON = update(PEOPLE).where(U.id == bindparam("b_person"))
 
 
+# A game view still to be made (games.render with its values bound): the caller renders it after
+# the commit, outside the write lock that every other write waits for. It needs no database, and
+# the patch image it inlines (cut and PNG-encoded on a cache miss) cost as much as the statements.
+View = Callable[[], dict[str, Any]]
+
 StoredMove = namedtuple("StoredMove", "step action from_row from_col to_row to_col")   # (as _MOVES's rows)
 
 
@@ -120,9 +126,9 @@ RECENT = Recent()
 
 
 def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cookies: Mapping[str, str],
-             step: int, action: int, reaction_ms: float | None, now: datetime) -> tuple[dict[str, Any], tuple] | None:
-    """Play the move and return the game view and what to `RECENT.put` once the move is
-    committed, or None (nothing written) if it is not the ordinary case."""
+             step: int, action: int, reaction_ms: float | None, now: datetime) -> tuple[View, tuple] | None:
+    """Play the move and return its game view (to render once committed) and what to
+    `RECENT.put` then, or None (nothing written) if it is not the ordinary case."""
     if not 0 <= action < N_ACTIONS:
         return None
     conn = db.connection()
@@ -178,8 +184,8 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
             conn.execute(_ADD_EVENT, {"study_id": g.study_id, "participant_id": g.participant_id, "play_id": None,
                                       "kind": "finished", "at": now, "client_ms": None, "detail": None})
 
-    view = games.render(
-        s.grid, token=g.token, practice=g.practice, status=changes.get("status", g.status),
+    view = partial(
+        games.render, s.grid, token=g.token, practice=g.practice, status=changes.get("status", g.status),
         max_moves=g.max_moves, time_limit_s=g.time_limit_s, state=state, tokens=tokens,
         time_left=None if state.done else time_left,
         time_used=games.clock_used_s(g.started_at, now, g.time_limit_s) if state.done else None,
@@ -188,9 +194,10 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
 
 
 def try_start(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cookies: Mapping[str, str],
-              now: datetime) -> dict[str, Any] | None:
-    """Start the game and return its view, or None (nothing written) if it is not the ordinary
-    case: that is games.start's, through game_api.start, with every rule and refusal."""
+              now: datetime) -> View | None:
+    """Start the game and return its view (to render once committed), or None (nothing written)
+    if it is not the ordinary case: that is games.start's, through game_api.start, with every
+    rule and refusal."""
     if len(token) > games.MAX_TOKEN:
         return None
     conn = db.connection()
@@ -224,8 +231,8 @@ def try_start(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cook
         scored = pp.scored_of(plays)
         number, of = [x.id for x in scored].index(g.id) + 1, len(scored)
     state = GameState(s.grid, (g.start_row, g.start_col), (g.goal_row, g.goal_col), g.max_moves)
-    return games.render(
-        s.grid, token=g.token, practice=g.practice, status=m.STARTED, max_moves=g.max_moves,
+    return partial(
+        games.render, s.grid, token=g.token, practice=g.practice, status=m.STARTED, max_moves=g.max_moves,
         time_limit_s=g.time_limit_s, state=state, tokens=tokens,
         time_left=None if deadline is None else (deadline - now).total_seconds(), time_used=None,
         number=number, of=of, png=lambda cell: s.images.png(g.area_id, cell))

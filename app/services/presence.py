@@ -15,6 +15,11 @@ from app.services import participants as pp
 from app.services.studies import LoadedStudy
 
 
+def due(p: m.Participant, now: datetime, force: bool = False) -> bool:
+    """Whether `touch` would write anything now."""
+    return force or p.state == m.TIMED_OUT or now - p.last_seen_at >= pp.TOUCH_EVERY
+
+
 def touch(db: Session, study: LoadedStudy, p: m.Participant, now: datetime, force: bool = False) -> None:
     """The participant was seen now. One who had timed out is back: restore their state and
     give them scored games again for the slots that were released.
@@ -22,7 +27,7 @@ def touch(db: Session, study: LoadedStudy, p: m.Participant, now: datetime, forc
     The last-seen time is written at most every `pp.TOUCH_EVERY` (unless `force`): it only has to
     be good to minutes (release after absence, "online"), and most requests then write nothing."""
     if p.state != m.TIMED_OUT:
-        if force or now - p.last_seen_at >= pp.TOUCH_EVERY:
+        if due(p, now, force):
             p.last_seen_at = now
         return
     p.last_seen_at = now

@@ -233,3 +233,78 @@ def test_a_games_history_is_read_again_once_another_worker_has_moved(tmp_path, d
         steps = db.scalars(select(m.Move.step).order_by(m.Move.step)).all()
     assert steps == [0, 1, 2, 3]
     app.state.sessions.dispose()
+
+
+def writes_counted(app, monkeypatch) -> dict:
+    """Count the app's write transactions, and mark the thread inside one (`inside()`)."""
+    from contextlib import contextmanager
+    import threading
+
+    db, real = app.state.db, app.state.db.write
+    seen, mark = {"writes": 0}, threading.local()
+
+    @contextmanager
+    def write():
+        seen["writes"] += 1
+        mark.on = True
+        try:
+            with real() as s:
+                yield s
+        finally:
+            mark.on = False
+    monkeypatch.setattr(db, "write", write)
+    seen["inside"] = lambda: getattr(mark, "on", False)
+    return seen
+
+
+def test_game_views_are_rendered_outside_the_write_transaction(tmp_path, dataset, monkeypatch):
+    """The Core start and move render their view (the inline patch image, cut and PNG-encoded)
+    once committed: the write lock, which every other write waits for, holds only statements."""
+    f = tmp_path / "study.toml"
+    f.write_text(study_toml(dataset.path, time_limit_s=600))
+    app = create_app(Settings(database_url=db_url(tmp_path), studies=[f]), clock=FakeClock())
+    c = TestClient(app, base_url="http://testserver")
+    c.post("/s/t/consent", data={"decision": "accept", "participant": "p1"}, follow_redirects=False)
+    seen = writes_counted(app, monkeypatch)
+    images, calls = app.state.studies["t"].images, []
+    real_png = images.png
+    monkeypatch.setattr(images, "png", lambda *a: calls.append(seen["inside"]()) or real_png(*a))
+    g = c.post(f"/api/games/{c.post('/api/s/t/practice').json()['game']}/start").json()
+    g = c.post(f"/api/games/{g['game']}/moves", json={"step": 0, "action": 2}).json()
+    assert g["current_image_data"].startswith("data:image/png;base64,")
+    assert calls == [False, False]              # the start's and the move's patch, both after the commit
+    app.state.sessions.dispose()
+
+
+def test_page_views_write_only_when_the_participant_is_due_to_be_seen(tmp_path, dataset, monkeypatch):
+    """The entry link and the study's pages write nothing unless presence.touch has something to
+    write (the last-seen time every TOUCH_EVERY, a participant back after a timeout): a read
+    transaction, no write lock. When it is due, the page writes it."""
+    clock = FakeClock()
+    f = tmp_path / "study.toml"
+    f.write_text(study_toml(dataset.path, time_limit_s=600))
+    app = create_app(Settings(database_url=db_url(tmp_path), studies=[f]), clock=clock)
+    c = TestClient(app, base_url="http://testserver")
+    assert TestClient(app, base_url="http://testserver").get("/s/t?participant=new").status_code == 200
+    c.post("/s/t/consent", data={"decision": "accept", "participant": "p1"}, follow_redirects=False)
+    seen = writes_counted(app, monkeypatch)
+
+    def last_seen():
+        with app.state.sessions() as db:
+            p = db.scalar(select(m.Participant).where(m.Participant.external_id == "p1"))
+            return p.last_seen_at, p.state
+
+    consented = last_seen()[0]
+    for url in ("/s/t/instructions", "/s/t/play", "/s/t?participant=p1"):
+        assert c.get(url, follow_redirects=False).status_code in (200, 303)
+    assert seen["writes"] == 0 and last_seen()[0] == consented
+    clock.advance(11)
+    assert c.get("/s/t/instructions").status_code == 200
+    assert seen["writes"] == 1 and last_seen()[0] == clock.now
+    with app.state.sessions() as db:            # as the release after absence leaves them
+        p = db.scalar(select(m.Participant).where(m.Participant.external_id == "p1"))
+        p.state = m.TIMED_OUT
+        db.commit()
+    assert c.get("/s/t/instructions").status_code == 200
+    assert seen["writes"] == 2 and last_seen()[1] == m.CONSENTED      # back: restored, in a write
+    app.state.sessions.dispose()
