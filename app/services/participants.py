@@ -12,8 +12,8 @@ import hmac
 import re
 import secrets
 from dataclasses import dataclass
-from typing import Mapping
 from datetime import datetime, timedelta
+from typing import Mapping
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
