@@ -170,8 +170,8 @@ def _report_progress(kind: str, sr: SeedRun) -> None:
         lines = [ln for ln in p.read_text().splitlines() if ln.strip()] if p.exists() else []
     except OSError:
         return
-    if len(lines) < sr.lines:     # a resumed run cut its log back to its state
-        sr.lines = 0
+    if len(lines) < sr.lines:     # a resumed run cut its log back to its state: what is left was reported
+        sr.lines = len(lines)
     for ln in lines[sr.lines:]:
         try:
             rec = json.loads(ln)

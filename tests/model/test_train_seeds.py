@@ -120,6 +120,26 @@ def test_plan_names_each_seed_and_refuses_existing_runs(ramp_dataset, embedder_c
         seeds_mod.plan("agent", ReinforceArgs, {**explicit, "seed": 1}, [0], resume=False, overwrite=False)
 
 
+def test_progress_of_a_resumed_seed_is_not_shown_twice(tmp_path, monkeypatch):
+    """A resumed seed cuts its log.jsonl back to its checkpoint and writes on from there: the
+    parent shows only the records after that, not the whole history again."""
+    said = []
+    monkeypatch.setattr(seeds_mod, "_say", said.append)
+    run = tmp_path / "run"
+    run.mkdir()
+    sr = seeds_mod.SeedRun(seed=1, args=ReinforceArgs(dataset="d", embedder="e", iters=1000), argv=[], run=run, out=None, log=tmp_path / "l")
+    recs = [json.dumps({"iter": i, "val_success_flips": i / 1000}) for i in (0, 250, 500)]
+    (run / "log.jsonl").write_text("\n".join(recs) + "\n")
+    seeds_mod._report_progress("agent", sr)
+    assert [x.split("iter ")[1].split("/")[0] for x in said] == ["0", "250", "500"]
+    (run / "log.jsonl").write_text("\n".join(recs[:2]) + "\n")                 # resumed from iter 250
+    seeds_mod._report_progress("agent", sr)
+    (run / "log.jsonl").write_text("\n".join(recs[:2] + [json.dumps({"iter": 500, "val_success_flips": 0.6})]) + "\n")
+    seeds_mod._report_progress("agent", sr)
+    assert [x.split("iter ")[1].split("/")[0] for x in said] == ["0", "250", "500", "500"]
+    assert "0.6000" in said[-1]
+
+
 def test_summary_mean_sd_and_median_seed(tmp_path):
     from model.nets.policy import AgentConfig
 
