@@ -105,9 +105,10 @@ POINTS: tuple[Point, ...] = (
     Point("agent", "residual",
           False, "move probabilities softmax(fc(h)); no residual",
           True, f"{RUN_CONFIG}: EE_residual = True; probabilities softmax(fc(h) + l) (WEIGHTS.md section 2)",
-          "validation, 12,000-step schedule, 4 flips: 76.0 % without (`airloc-no-residual.pt`) and 76.0 % with "
-          "(`airloc-12k.pt`); test 66.5 against 69.3 %, dense +3.0 points for the residual (-1.2 to +6.1) "
-          "(docs/training.md, docs/results/dubai-test.md)"),
+          "validation, 12,000-step schedule, 5 seeds each: dense 71.2 ± 1.6 % without (`airloc-no-residual*.pt`) "
+          "against 75.7 ± 0.9 % with (`airloc-12k*.pt`), +4.5 points for the residual (95% CI +1.4 to +5.8), "
+          "6.6 at distance 1 and 3.4-4.4 at 2-4; fixed list 72.7 ± 2.6 against 73.6 ± 2.6 %; test list 65.5 ± 2.0 against "
+          "69.4 ± 2.7 % (docs/results/ablations-val.md, docs/results/dubai-test.md)"),
     Point("agent", "norm_group",
           "current", "returns normalised within groups of the same distance left to the goal",
           "current", "utils/agent_utils.py, normalize_grid: groups by the distance of each move's cell to the goal",
