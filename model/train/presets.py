@@ -112,9 +112,10 @@ POINTS: tuple[Point, ...] = (
     Point("agent", "norm_group",
           "current", "returns normalised within groups of the same distance left to the goal",
           "current", "utils/agent_utils.py, normalize_grid: groups by the distance of each move's cell to the goal",
-          "validation, 12,000-step schedule, 4 flips: 76.2 % by the distance left (`airloc-norm-current.pt`), "
-          "76.0 % by the initial distance (`airloc-12k.pt`); test 68.8 against 69.3 %, dense +2.3 points for "
-          "the initial distance (+0.4 to +4.2) (docs/training.md, docs/results/dubai-test.md)"),
+          "validation, 12,000-step schedule, 5 seeds each: dense 73.5 ± 1.0 % by the distance left "
+          "(`airloc-norm-current*.pt`) against 75.7 ± 0.9 % by the initial distance (`airloc-12k*.pt`), +2.2 "
+          "points for the initial distance (95% CI +0.1 to +3.0); fixed list 72.1 ± 2.7 against 73.6 ± 2.6 %; "
+          "test list 69.8 ± 1.7 against 69.4 ± 2.7 % (docs/results/ablations-val.md, docs/results/dubai-test.md)"),
     Point("agent", "norm_cap",
           UNSTATED, "not stated; the preset keeps one group per distance",
           6, "normalize_grid: one group for each distance 1..5 and one for every distance above 5",
