@@ -65,7 +65,10 @@ def make_engine(url: str, mode: str = WRITE, pool_size: int = 8, busy_timeout_s:
     Other backends use their own isolation (row locks where it matters; see assignment)."""
     u = make_url(url)
     if u.get_backend_name() != "sqlite":
-        return create_engine(url, pool_pre_ping=True, pool_size=pool_size, max_overflow=pool_size, pool_timeout=10)
+        # No pre-ping: it is a round trip (SELECT 1) before every transaction, an eighth of a move's.
+        # A connection that PostgreSQL dropped (a restart) fails its request instead, answered as a
+        # 503 "try again" (app/storage.py), and SQLAlchemy then replaces every pooled connection.
+        return create_engine(url, pool_size=pool_size, max_overflow=pool_size, pool_timeout=10)
     if u.database and u.database != ":memory:" and not u.database.startswith("file:"):   # (file: URIs as given)
         Path(u.database).parent.mkdir(parents=True, exist_ok=True)
     engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": busy_timeout_s},
@@ -101,8 +104,9 @@ class Database:
     ended within one call in one thread, so no lock or pooled connection is ever held across a
     dependency -> handler hop or while a response is sent.
 
-    - `read()`: a consistent snapshot; flushing anything from it is an error (a write done in a
-      read transaction would be lost silently otherwise).
+    - `read()`: on SQLite a consistent snapshot; on PostgreSQL each statement's own (as its
+      default isolation gives in a transaction too). Flushing anything from it is an error (a
+      write done in a read transaction would be lost silently otherwise).
     - `write()`: committed at the end of the block, rolled back on an exception. On SQLite the
       threads of one process queue for the write lock here, on a Python lock (fair and without
       polling), for at most `write_wait_s`; then `Busy` (503 Retry-After). Other processes on the
@@ -120,7 +124,12 @@ class Database:
             self.write_engine = make_engine(url, WRITE, 4, busy_timeout_s, synchronous, pages)
             self.read_engine = make_engine(url, READ, pool_size, busy_timeout_s, synchronous)
         else:
-            self.write_engine = self.read_engine = make_engine(url, WRITE, pool_size)
+            # One pool; reads in autocommit. PostgreSQL's default isolation (READ COMMITTED) gives
+            # each statement its own snapshot, inside a transaction or not, so a read transaction
+            # there would see nothing more consistent and costs two more round trips (BEGIN,
+            # ROLLBACK): a third of a one-query read's time.
+            self.write_engine = make_engine(url, WRITE, pool_size)
+            self.read_engine = self.write_engine.execution_options(isolation_level="AUTOCOMMIT")
         self._writer = session_factory(self.write_engine)
         self._reader = session_factory(self.read_engine)
         event.listen(self._reader, "before_flush", _no_flush)
@@ -169,7 +178,7 @@ class Database:
 
     def dispose(self) -> None:
         self.write_engine.dispose()
-        if self.read_engine is not self.write_engine:
+        if self.is_sqlite:                  # (on PostgreSQL the read engine shares the write pool)
             self.read_engine.dispose()
 
 

@@ -40,9 +40,17 @@ KINDS = (
 )
 
 
+LOST = _Kind((), "storage_reconnecting", "the server lost its database connection and is reconnecting; try again",
+             "the database dropped the connection (a restart or a network break): the pool is replaced and "
+             "the next requests reconnect", 1)
+
+
 def storage_problem(e: BaseException) -> StorageProblem | None:
     """The storage problem behind a database error, or None if it is not one."""
     text = str(getattr(e, "orig", None) or e).lower()
+    if getattr(e, "connection_invalidated", False):      # (SQLAlchemy saw a disconnect)
+        return StorageProblem(LOST.code, LOST.detail, f"{LOST.log_line} ({text.splitlines()[0][:200]})",
+                              LOST.retry_after)
     for k in KINDS:
         if any(n in text for n in k.needles):
             return StorageProblem(k.code, k.detail, f"{k.log_line} ({text.splitlines()[0][:200]})", k.retry_after)

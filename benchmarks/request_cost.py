@@ -8,7 +8,11 @@ ms whole, in the service and outside it, and in write transactions (`write_ms`: 
 time the request held the process's write lock, which every other write waits for; the queue of
 a launch is there); `arrival_ms`, one of each request up to the scored games.
 
-    python benchmarks/request_cost.py [--participants 30] [--games 12]
+    python benchmarks/request_cost.py [--participants 30] [--games 12] [--postgres]
+
+Per request kind also `cpu_ms` (this process's CPU: the server's own, without the database's
+on PostgreSQL) and `statements` (SQL statements sent, each a round trip to the database); over
+all requests, the server's and (with --postgres) PostgreSQL's CPU per request.
 
 Sequential, so each time is the request's own cost without queueing (on an idle machine, about
 its CPU time). It answers "what would make the arrival cheaper", which benchmarks/web_load.py
@@ -34,10 +38,12 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))       # the tests' helpers: a small generated dataset, a study file
 warnings.filterwarnings("ignore")
-from machine import python_probe_ms  # noqa: E402  (benchmarks/machine.py, beside this file)
+from machine import python_probe_ms, tree_cpu_s  # noqa: E402  (benchmarks/machine.py, beside this file)
 
 STUDY = "cost"
 CURRENT = [""]          # the request kind being timed (one request at a time)
+CPU: defaultdict = defaultdict(float)           # request kind -> this process's CPU seconds
+STATEMENTS: Counter = Counter()                 # request kind -> SQL statements sent
 # request kind -> the service call its route makes (module in app/services, function)
 SERVICE_OF = {"entry": ("entry", "entry"), "consent": ("entry", "consent"), "instructions": ("entry", "page"),
               "game page": ("entry", "play_page"), "practice": ("game_api", "new_practice"),
@@ -88,10 +94,11 @@ class Client:
             elif msg["type"] == "http.response.body":
                 out["body"] += msg.get("body", b"")
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         CURRENT[0] = kind
         await self.app(scope, receive, send)
         self.whole[kind] += time.perf_counter() - t0
+        CPU[kind] += time.process_time() - c0
         self.count[kind] += 1
         if out["status"] >= 400:
             raise RuntimeError(f"{method} {path}: {out['status']} {out['body'][:200]!r}")
@@ -125,6 +132,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--participants", type=int, default=30)
     ap.add_argument("--games", type=int, default=12, help="scored games per participant")
+    ap.add_argument("--postgres", action="store_true",
+                    help="a throwaway PostgreSQL cluster (tests/pgtest.py, as benchmarks/web_load.py) instead of SQLite")
     a = ap.parse_args()
 
     import importlib
@@ -140,7 +149,14 @@ def main() -> None:
     study = tmp / "cost.toml"
     study.write_text(study_toml(ds.path, STUDY, per_difficulty=per, time_limit_s=600))
     os.environ.setdefault("AIRLOC_RESEARCHER_PASSWORD", "request cost benchmark")
-    app = create_app(Settings(database_url=f"sqlite:///{tmp / 'cost.sqlite'}", studies=[study]))
+    if a.postgres:
+        import pgtest
+
+        url = pgtest.new_postgres_database()
+        postmaster = [int((pgtest._cluster["data"] / "postmaster.pid").read_text().split()[0])]
+    else:
+        url, postmaster = f"sqlite:///{tmp / 'cost.sqlite'}", []
+    app = create_app(Settings(database_url=url, studies=[study]))
 
     inside: defaultdict = defaultdict(float)
     depth = threading.local()             # only the outermost call counts (play_page calls page)
@@ -177,6 +193,13 @@ def main() -> None:
             held[CURRENT[0]] += time.perf_counter() - t0
     Database.write = write
 
+    from sqlalchemy import event
+    from sqlalchemy.engine import Engine
+
+    @event.listens_for(Engine, "before_cursor_execute")
+    def _count(*_args):
+        STATEMENTS[CURRENT[0]] += 1
+
     whole: defaultdict = defaultdict(float)
     count: Counter = Counter()
 
@@ -187,21 +210,30 @@ def main() -> None:
                 await participant(Client(app, whole, count), i, rng)
 
     probe_before = python_probe_ms()
-    t0 = time.perf_counter()
+    t0, own0, db0 = time.perf_counter(), time.process_time(), sum(tree_cpu_s(postmaster))
     asyncio.run(run())
+    own_s, db_s = time.process_time() - own0, sum(tree_cpu_s(postmaster)) - db0
     out = {"participants": a.participants, "scored_games": a.games, "wall_s": round(time.perf_counter() - t0, 1),
            "load_average": [round(x, 2) for x in os.getloadavg()], "python": sys.version.split()[0],
            "python_probe_ms": {"before": probe_before, "after": python_probe_ms()},   # (benchmarks/machine.py)
+           "database": "postgresql" if a.postgres else "sqlite",
+           # CPU per request, all kinds together: this process's, and PostgreSQL's (its cluster's processes)
+           "cpu_ms_per_request": {"server": round(1000 * own_s / sum(count.values()), 2),
+                                  "database": round(1000 * db_s / sum(count.values()), 2) if a.postgres else None},
            "requests": {}}
     for kind, n in count.items():
         svc = inside[SERVICE_OF[kind]] if kind in SERVICE_OF else 0.0     # (a static file has no service)
         out["requests"][kind] = {"n": n, "mean_ms": round(1000 * whole[kind] / n, 2),
                                  "service_ms": round(1000 * svc / n, 2) if kind in SERVICE_OF else None,
                                  "outside_ms": round(1000 * (whole[kind] - svc) / n, 2),
-                                 "write_ms": round(1000 * held[kind] / n, 2)}
+                                 "write_ms": round(1000 * held[kind] / n, 2),
+                                 "cpu_ms": round(1000 * CPU[kind] / n, 2),
+                                 "statements": round(STATEMENTS[kind] / n, 2)}
     arrival = ("entry", "consent", "instructions", "game page", "practice", "start", "goal image", "scored")
     out["arrival_ms"] = round(sum(out["requests"][k]["mean_ms"] for k in arrival if k in out["requests"]), 1)
     out["arrival_write_ms"] = round(sum(out["requests"][k]["write_ms"] for k in arrival if k in out["requests"]), 1)
+    out["arrival_cpu_ms"] = round(sum(out["requests"][k]["cpu_ms"] for k in arrival if k in out["requests"]), 1)
+    out["arrival_statements"] = round(sum(out["requests"][k]["statements"] for k in arrival if k in out["requests"]), 1)
     print(json.dumps(out, indent=1))
 
 

@@ -35,7 +35,7 @@ import httpx
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-from machine import python_probe_ms  # noqa: E402  (benchmarks/machine.py, beside this file)
+from machine import python_probe_ms, tree_cpu_s  # noqa: E402  (benchmarks/machine.py, beside this file)
 
 STUDY = "load"
 
@@ -193,27 +193,6 @@ def start_server(args, tmp: Path) -> tuple[subprocess.Popen, str, str]:
         time.sleep(0.2)
     proc.kill()
     raise RuntimeError("the server did not answer within 60 s")
-
-
-def tree_cpu_s(pids: list[int]) -> tuple[float, float]:
-    """CPU seconds (user, system) used so far by these processes and their descendants, those
-    still running and those that ended and were waited for (Linux /proc)."""
-    tick = os.sysconf("SC_CLK_TCK")
-    stats = {}
-    for d in Path("/proc").iterdir():
-        if d.name.isdigit():
-            try:
-                f = (d / "stat").read_text().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            # ppid; utime + cutime, stime + cstime (c: children already waited for)
-            stats[int(d.name)] = (int(f[1]), (int(f[11]) + int(f[13])) / tick, (int(f[12]) + int(f[14])) / tick)
-    keep = set(pids)
-    for pid, (ppid, _, _) in sorted(stats.items()):
-        if ppid in keep:
-            keep.add(pid)
-    return (sum(u for pid, (_, u, _) in stats.items() if pid in keep),
-            sum(k for pid, (_, _, k) in stats.items() if pid in keep))
 
 
 def stored_moves(db: str) -> int:

@@ -133,6 +133,42 @@ def test_a_full_disk_answers_503_json_and_keeps_what_was_stored(dataset, tmp_pat
     assert c.post(f"/api/games/{g['game']}/moves", json={"step": 1, "action": a}).status_code == 200
 
 
+def test_a_dropped_postgresql_connection_is_one_503_then_the_pool_reconnects(dataset, tmp_path, caplog):
+    """No pre-ping on PostgreSQL (app/db.py): a connection the server dropped fails the request
+    that meets it, as a JSON 503 with Retry-After and a log line; the pool is replaced, and the
+    participant's retry goes through with nothing lost."""
+    from sqlalchemy import create_engine, text
+
+    from pgtest import postgres_url
+
+    url = postgres_url()
+    f = tmp_path / "study.toml"
+    f.write_text(study_toml(dataset.path, time_limit_s=3600))
+    app = create_app(Settings(database_url=url, studies=[f], researcher_password=TEST_PASSWORD))
+    c = TestClient(app, base_url="http://testserver", raise_server_exceptions=False)
+    c.post("/s/t/consent", data={"decision": "accept", "participant": "p1"})
+    g = c.post("/api/s/t/scored").json()["current"]
+    g = c.post(f"/api/games/{g['game']}/start").json()
+    start, goal = start_and_goal(app, g["game"])
+    a = next(a for a in range(8) if goal not in (move(start, a), move(move(start, a), a)))
+    assert c.post(f"/api/games/{g['game']}/moves", json={"step": 0, "action": a}).status_code == 200
+
+    admin = create_engine(url, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:     # what a PostgreSQL restart does to the server's pooled connections
+        dropped = conn.execute(text("SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity "
+                                    "WHERE datname = current_database() AND pid <> pg_backend_pid()")).scalar()
+    admin.dispose()
+    assert dropped >= 1
+    r = c.post(f"/api/games/{g['game']}/moves", json={"step": 1, "action": a})
+    assert r.status_code == 503 and r.json()["error"] == "storage_reconnecting" and r.headers["retry-after"] == "1"
+    assert any("dropped the connection" in rec.getMessage() for rec in caplog.records)
+    r = c.post(f"/api/games/{g['game']}/moves", json={"step": 1, "action": a})      # the retry
+    assert r.status_code == 200 and r.json()["moves_made"] == 2
+    with app.state.db.read() as s:
+        assert s.scalar(select(func.count()).select_from(m.Move)) == 2
+    app.state.db.dispose()
+
+
 def test_a_read_only_database_at_start_is_one_line(dataset, tmp_path):
     make_app(tmp_path, dataset).state.db.dispose()     # a database made and closed, then opened read-only
     f = tmp_path / "study.toml"
