@@ -10,9 +10,15 @@ release time are released back to the pool (`release_abandoned`).
 
 All of this runs inside the request's write transaction. On SQLite that holds the database's
 write lock from its start (app/db.py); on PostgreSQL `assign_scored` first locks the study's row
-(`SELECT ... FOR UPDATE`), so assignments of one study run one at a time across every worker
-and machine, while moves and everything else go on in parallel. Either way two participants
-joining at once cannot both take the same game.
+(`SELECT ... FOR NO KEY UPDATE`), so assignments of one study run one at a time across every
+worker and machine, while moves and everything else go on in parallel. Either way two
+participants joining at once cannot both take the same game.
+
+NO KEY UPDATE, not UPDATE: every insert of a row that names the study (a participant, a play,
+an event such as a game's start) takes a KEY SHARE lock on the study's row for its foreign key,
+which FOR UPDATE blocks and FOR NO KEY UPDATE does not. With FOR UPDATE each consent, practice
+game and game start of the whole study waited behind the queue of assignments during a launch
+(400 arrivals: start p99 0.7 s); two assignments still exclude each other.
 """
 
 from __future__ import annotations
@@ -67,7 +73,7 @@ def lock_study(db: Session, study: LoadedStudy) -> None:
         return
     held = _locked_studies(db)
     if study.id not in held:
-        db.execute(select(m.Study.id).where(m.Study.id == study.id).with_for_update())
+        db.execute(select(m.Study.id).where(m.Study.id == study.id).with_for_update(key_share=True))
         held.add(study.id)
 
 

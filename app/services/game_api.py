@@ -41,9 +41,9 @@ def own_play(db: Session, studies: Mapping[str, LoadedStudy], token: str,
              cookies: Mapping[str, str]) -> tuple[m.Play, LoadedStudy, m.Participant]:
     """The game named by `token`, if it belongs to the participant of this browser."""
     # the game and its moves come with the play: a move needs both (one query each, not lazy loads).
-    # FOR UPDATE: on PostgreSQL two tabs' moves on one game run one after the other (SQLite's
-    # write transactions already do).
-    play = db.scalar(select(m.Play).where(m.Play.token == token).with_for_update(of=m.Play)
+    # FOR NO KEY UPDATE: on PostgreSQL two tabs' moves on one game run one after the other
+    # (SQLite's write transactions already do); inserts naming the play do not wait (assignment.py).
+    play = db.scalar(select(m.Play).where(m.Play.token == token).with_for_update(of=m.Play, key_share=True)
                      .options(joinedload(m.Play.game, innerjoin=True), selectinload(m.Play.moves),
                               selectinload(m.Play.tokens))) \
         if len(token) <= games.MAX_TOKEN else None
@@ -79,9 +79,9 @@ def new_practice(database: Database, s: LoadedStudy, cookies, now: datetime) -> 
 
 def begin_scored(database: Database, s: LoadedStudy, cookies, now: datetime) -> dict[str, Any]:
     with database.write() as db:
-        # The study's row before anything else: on PostgreSQL an insert that names the study
-        # (an event, a play) takes a share lock on it, and two assignments that each held one
-        # while asking for the row's update lock deadlocked (400 participants, 2 workers).
+        # The study's row before anything else (assignment.lock_study): one lock order for
+        # every assignment. (When it was FOR UPDATE, two assignments that each held the key
+        # share lock of an insert naming the study while asking for it deadlocked.)
         assignment.lock_study(db, s)
         p = seen(db, s, cookies, now)
         progress.begin_scored(db, s, p, now)

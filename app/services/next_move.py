@@ -61,7 +61,8 @@ _PLAY = (select(P.id, P.token, P.study_id, P.participant_id, P.practice, P.statu
                 G.max_moves, U.state, U.cookie_hash, U.last_seen_at)
          .select_from(PLAYS.join(GAMES, G.key == P.game_key).join(PEOPLE, U.id == P.participant_id))
          .where(P.token == bindparam("token"))
-         .with_for_update(of=PLAYS))      # PostgreSQL: one move of a game at a time
+         .with_for_update(of=PLAYS, key_share=True))   # PostgreSQL: one move of a game at a time
+# (NO KEY UPDATE: it excludes another move or start of the play, not an insert naming the play)
 _MOVES = (select(MV.step, MV.action, MV.from_row, MV.from_col, MV.to_row, MV.to_col)
           .where(MV.play_id == bindparam("play")).order_by(MV.step))
 _TOKENS = select(TK.role, TK.row, TK.col, TK.token).where(TK.play_id == bindparam("play"))
@@ -72,7 +73,7 @@ _TO_START = (select(P.id, P.token, P.study_id, P.participant_id, P.practice, P.s
                     U.state, U.cookie_hash, U.last_seen_at)
              .select_from(PLAYS.join(GAMES, G.key == P.game_key).join(PEOPLE, U.id == P.participant_id))
              .where(P.token == bindparam("token"))
-             .with_for_update(of=PLAYS))
+             .with_for_update(of=PLAYS, key_share=True))
 _PERSON = select(U.id, U.state, U.last_seen_at).where(U.cookie_hash == bindparam("hash"),
                                                     U.study_id == bindparam("study"))
 _PLAYS_GAMES = (select(P.id, P.token, P.practice, P.status, P.ordinal, P.time_limit_s, G.max_moves)

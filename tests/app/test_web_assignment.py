@@ -128,7 +128,7 @@ def test_concurrent_joins_do_not_take_the_same_game(env):
 
 
 def test_the_study_row_is_locked_once_per_transaction(tmp_path):
-    """On PostgreSQL `lock_study` runs its SELECT ... FOR UPDATE once per transaction however
+    """On PostgreSQL `lock_study` runs its SELECT ... FOR NO KEY UPDATE once per transaction however
     often it is called (game_api.begin_scored locks before anything else, assign_scored again),
     and again in the session's next transaction."""
     from sqlalchemy import event
@@ -138,7 +138,7 @@ def test_the_study_row_is_locked_once_per_transaction(tmp_path):
     init_schema(engine)
     locks = []
     event.listen(engine, "before_cursor_execute",
-                 lambda conn, cur, stmt, *a: locks.append(stmt) if "FOR UPDATE" in stmt else None)
+                 lambda conn, cur, stmt, *a: locks.append(stmt) if "FOR NO KEY UPDATE" in stmt else None)
     study = type("S", (), {"id": "s"})()
     with session_factory(engine)() as db:
         for _ in range(3):
@@ -149,4 +149,36 @@ def test_the_study_row_is_locked_once_per_transaction(tmp_path):
         assignment.lock_study(db, type("S", (), {"id": "t"})())
         assert len(locks) == 3
         db.rollback()
+    engine.dispose()
+
+
+def test_the_study_lock_excludes_assignments_not_inserts_naming_the_study(dataset, tmp_path):
+    """While one assignment holds its study's row (PostgreSQL), a participant can still consent
+    and an event naming the study can still be stored (their foreign keys' KEY SHARE locks do
+    not wait for FOR NO KEY UPDATE); a second assignment's lock waits (here: times out)."""
+    from sqlalchemy import text
+    from sqlalchemy.exc import OperationalError
+
+    from pgtest import postgres_url
+    study = open_study(parse_study(study_toml(dataset.path, per_difficulty=MIX), "s.toml"))
+    engine = make_engine(postgres_url())
+    init_schema(engine)
+    sessions = session_factory(engine)
+    clock = FakeClock()
+    with sessions() as db:
+        register(db, study, clock())
+        db.commit()
+    with sessions() as holder, sessions() as other:
+        assignment.lock_study(holder, study)
+        other.execute(text("SET LOCAL lock_timeout = '2s'"))
+        p, _, _ = pp.consent(other, study, pp.Identity("joining", "param"), clock())    # a participant row
+        pp.log(other, p, "page_shown", clock())                                          # an event row
+        other.commit()
+        other.execute(text("SET LOCAL lock_timeout = '200ms'"))
+        with pytest.raises(OperationalError, match="lock timeout"):
+            assignment.lock_study(other, study)
+        other.rollback()
+        holder.rollback()
+    with sessions() as db:
+        assert db.scalar(select(m.Participant.external_id)) == "joining"
     engine.dispose()
