@@ -68,7 +68,10 @@ def make_engine(url: str, mode: str = WRITE, pool_size: int = 8, busy_timeout_s:
         # No pre-ping: it is a round trip (SELECT 1) before every transaction, an eighth of a move's.
         # A connection that PostgreSQL dropped (a restart) fails its request instead, answered as a
         # 503 "try again" (app/storage.py), and SQLAlchemy then replaces every pooled connection.
-        return create_engine(url, pool_size=pool_size, max_overflow=pool_size, pool_timeout=10)
+        # Connections are renewed after 30 min (a check of their age, no round trip), before a
+        # proxy or firewall between machines drops them for being idle.
+        return create_engine(url, pool_size=pool_size, max_overflow=pool_size, pool_timeout=10,
+                             pool_recycle=1800)
     if u.database and u.database != ":memory:" and not u.database.startswith("file:"):   # (file: URIs as given)
         Path(u.database).parent.mkdir(parents=True, exist_ok=True)
     engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": busy_timeout_s},
