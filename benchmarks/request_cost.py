@@ -153,7 +153,7 @@ def main() -> None:
         import pgtest
 
         url = pgtest.new_postgres_database()
-        postmaster = [int((pgtest._cluster["data"] / "postmaster.pid").read_text().split()[0])]
+        postmaster = [pgtest.postmaster_pid()]
     else:
         url, postmaster = f"sqlite:///{tmp / 'cost.sqlite'}", []
     app = create_app(Settings(database_url=url, studies=[study]))

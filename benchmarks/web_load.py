@@ -256,7 +256,7 @@ def main() -> None:
         import pgtest
 
         args.db = pgtest.new_postgres_database()
-        postmaster = int((pgtest._cluster["data"] / "postmaster.pid").read_text().split()[0])
+        postmaster = pgtest.postmaster_pid()
     else:
         postmaster = None
     probe_before = python_probe_ms()

@@ -89,6 +89,11 @@ def new_postgres_database() -> str:
     return f"postgresql+psycopg://airloc@127.0.0.1:{_cluster['port']}/{name}"
 
 
+def postmaster_pid() -> int:
+    """The test cluster's server process (its children serve the connections): for CPU accounting."""
+    return int((_cluster["data"] / "postmaster.pid").read_text().split()[0])
+
+
 def postgres_url() -> str:
     """A new PostgreSQL database, or skip the test with the reason PostgreSQL is not available."""
     try:

@@ -28,17 +28,22 @@ def dataset(tmp_path_factory):
                               fractions=(0.5, 0.0, 0.5))
 
 
-@pytest.fixture
-def env(dataset, tmp_path):
+def registered(dataset, url: str):
+    """The study (MIX) registered in a new database at `url`: study, sessions, clock, engine."""
     study = open_study(parse_study(study_toml(dataset.path, per_difficulty=MIX), "s.toml"))
-    engine = make_engine(f"sqlite:///{tmp_path}/db.sqlite")
+    engine = make_engine(url)
     init_schema(engine)
     sessions = session_factory(engine)
     clock = FakeClock()
     with sessions() as db:
         register(db, study, clock())
         db.commit()
-    return study, sessions, clock
+    return study, sessions, clock, engine
+
+
+@pytest.fixture
+def env(dataset, tmp_path):
+    return registered(dataset, f"sqlite:///{tmp_path}/db.sqlite")[:3]
 
 
 def join_and_assign(study, sessions, clock, name: str) -> list[str]:
@@ -160,14 +165,7 @@ def test_the_study_lock_excludes_assignments_not_inserts_naming_the_study(datase
     from sqlalchemy.exc import OperationalError
 
     from pgtest import postgres_url
-    study = open_study(parse_study(study_toml(dataset.path, per_difficulty=MIX), "s.toml"))
-    engine = make_engine(postgres_url())
-    init_schema(engine)
-    sessions = session_factory(engine)
-    clock = FakeClock()
-    with sessions() as db:
-        register(db, study, clock())
-        db.commit()
+    study, sessions, clock, engine = registered(dataset, postgres_url())
     with sessions() as holder, sessions() as other:
         assignment.lock_study(holder, study)
         other.execute(text("SET LOCAL lock_timeout = '2s'"))
