@@ -16,6 +16,8 @@
     researcher_credentials   the researcher's login (a scrypt hash, never the password)
     researcher_sessions      logged-in researcher browsers (sha256 of the cookie, CSRF token, expiry)
     agent_jobs     an agent's game of a study for a worker to play (v5): queued, claimed, done or failed
+    game_loads     per study and scored game, how many participants hold it (v6; kept by
+                   app/services/assignment.py, so an assignment reads one row per game)
 """
 
 from __future__ import annotations
@@ -145,6 +147,17 @@ class Play(Base):
     moves: Mapped[list["Move"]] = relationship(back_populates="play", order_by="Move.step")
     # the opaque names of the images this play has shown (a move reads and extends them)
     tokens: Mapped[list["PatchToken"]] = relationship(order_by="PatchToken.token")
+
+
+class GameLoad(Base):
+    """How many participants hold a scored game of a study: what `assignment.counted` counts over
+    the plays, kept so that an assignment under the study's lock reads a row per game instead of
+    every scored play of the study. Written only under that lock (app/services/assignment.py)."""
+    __tablename__ = "game_loads"
+
+    study_id: Mapped[str] = mapped_column(ForeignKey("studies.id"), primary_key=True)
+    game_key: Mapped[str] = mapped_column(ForeignKey("games.key"), primary_key=True)
+    holders: Mapped[int] = mapped_column(Integer)
 
 
 class Move(Base):

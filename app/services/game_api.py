@@ -78,15 +78,17 @@ def new_practice(database: Database, s: LoadedStudy, cookies, now: datetime) -> 
 
 
 def begin_scored(database: Database, s: LoadedStudy, cookies, now: datetime) -> dict[str, Any]:
+    """Begin the scored games: the assignment (which takes the study's lock last, for as short
+    as it can: assignment.py) committed first, the session view read after, outside the lock."""
     with database.write() as db:
-        # The study's row before anything else (assignment.lock_study): one lock order for
-        # every assignment. (When it was FOR UPDATE, two assignments that each held the key
-        # share lock of an insert naming the study while asking for it deadlocked.)
-        assignment.lock_study(db, s)
         p = seen(db, s, cookies, now)
         progress.begin_scored(db, s, p, now)
-        db.flush()             # (the Core session view below reads the rows, not these objects)
-        return next_move.try_session(db, s, cookies, now) or progress.session_view(db, s, p, now)
+    with database.read() as db:
+        view = next_move.try_session(db, s, cookies, now)   # (writes nothing: the participant was just seen)
+    if view is not None:
+        return view
+    with database.write() as db:        # (not the ordinary case: the ORM's view, which may write)
+        return progress.session_view(db, s, seen(db, s, cookies, now), now)
 
 
 def page_event(database: Database, s: LoadedStudy, cookies, kind: str, game: str | None,

@@ -33,6 +33,7 @@ from sqlalchemy.orm import Session
 
 from app import models as m
 from app.errors import ApiError, conflict
+from app.services import assignment
 from app.services import participants as pp
 from model.env.grid import ABANDONED, N_ACTIONS, PLAYING, TIMEOUT, GameState, Grid
 from app.services.studies import LoadedStudy
@@ -173,15 +174,18 @@ def abandon(db: Session, play: m.Play, grid: Grid, now: datetime, reason: str) -
     _finish(db, play, state, end)
 
 
-def end_open_games(db: Session, study, p: m.Participant, now: datetime, reason: str) -> None:
-    """A participant leaves the study (withdraws): a running game is abandoned, unstarted scored
-    games go back to the pool, and practice games go if the study does not keep them."""
+def leave(db: Session, study: LoadedStudy | None, p: m.Participant, now: datetime, reason: str) -> None:
+    """A participant leaves the study (withdraws, or is withdrawn): a running game is abandoned
+    (given the study), unstarted scored games go back to the pool, practice games go if the study
+    does not keep them, and none of their scored games counts towards the study's loads now."""
     for play in p.plays:
-        if play.status == m.STARTED:
+        if play.status == m.STARTED and study is not None:
             abandon(db, play, study.grid, now, reason)
         elif play.status == m.ASSIGNED and not play.practice:
             play.status = m.RELEASED
-    discard_practice(db, study, p, now)
+    if study is not None:
+        discard_practice(db, study, p, now)
+    assignment.recount(db, p.study_id, {x.game_key for x in p.plays if not x.practice})
 
 
 def discard_practice(db: Session, study, p: m.Participant, now: datetime) -> int:
@@ -332,9 +336,4 @@ def withdraw(db: Session, p: m.Participant, now: datetime, study: LoadedStudy | 
         return
     p.state = m.WITHDRAWN           # first: the abandoned game must not finish the participant
     pp.log(db, p, "withdrew", now)
-    if study is not None:
-        end_open_games(db, study, p, now, "withdrew")
-    else:
-        for play in p.plays:
-            if play.status == m.ASSIGNED and not play.practice:
-                play.status = m.RELEASED
+    leave(db, study, p, now, "withdrew")

@@ -32,9 +32,8 @@ def touch(db: Session, study: LoadedStudy, p: m.Participant, now: datetime, forc
         return
     p.last_seen_at = now
     plays = list(p.plays)
-    if p.scored_started_at is not None:
-        p.state = m.PLAYING
-        assignment.assign_scored(db, study, p, now)
-    else:
-        p.state = m.PRACTISING if any(x.practice for x in plays) else m.CONSENTED
+    p.state = m.PLAYING if p.scored_started_at is not None else (
+        m.PRACTISING if any(x.practice for x in plays) else m.CONSENTED)
     pp.log(db, p, "back_after_timeout", now, detail={"state": p.state})
+    if p.state == m.PLAYING:
+        assignment.assign_scored(db, study, p, now)   # (last: it ends holding the study's lock)

@@ -91,5 +91,5 @@ def begin_scored(db: Session, study: LoadedStudy, p: m.Participant, now: datetim
         x.status = m.RELEASED
     games.discard_practice(db, study, p, now)     # (a study that does not keep practice games)
     p.state, p.scored_started_at = m.PLAYING, now
-    assignment.assign_scored(db, study, p, now)
     pp.log(db, p, "scored_started", now)
+    assignment.assign_scored(db, study, p, now)       # (last: it ends holding the study's lock)

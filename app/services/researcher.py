@@ -18,7 +18,7 @@ from sqlalchemy import delete, func, or_, select
 from sqlalchemy.orm import Session
 
 from app import models as m
-from app.services import games
+from app.services import assignment, games
 from app.services import participants as pp
 from app.services import population as pop
 from app.services import records as rec
@@ -139,18 +139,14 @@ def withdraw(db: Session, p: m.Participant, now: datetime, study: LoadedStudy | 
     before = p.state
     p.state = m.WITHDRAWN
     pp.log(db, p, "withdrawn_by_researcher", now, detail={"state_before": before})
-    if study is not None:
-        games.end_open_games(db, study, p, now, "withdrawn by the researcher")
-    else:
-        for play in p.plays:
-            if play.status == m.ASSIGNED and not play.practice:
-                play.status = m.RELEASED
+    games.leave(db, study, p, now, "withdrawn by the researcher")
     return True
 
 
 def delete_participant(db: Session, p: m.Participant, now: datetime) -> dict[str, int]:
     """Delete the participant's data; the caller commits (one transaction: all or nothing)."""
     study_id, pid = p.study_id, p.id
+    held = {x.game_key for x in p.plays if not x.practice}
     db.flush()
     for play in list(p.plays):          # the deleted rows must not be flushed back from the session
         for mv in list(play.moves):
@@ -171,7 +167,7 @@ def delete_participant(db: Session, p: m.Participant, now: datetime) -> dict[str
                                         execution_options=quiet).rowcount
     db.add(m.Event(study_id=study_id, participant_id=None, play_id=None, kind="participant_deleted", at=now,
                    detail={k: v for k, v in counts.items()}))
-    db.flush()
+    assignment.recount(db, study_id, held)       # (their games no longer count; flushes)
     return counts
 
 

@@ -276,10 +276,11 @@ def test_migration_adds_the_agent_jobs_to_a_version_4_database(tmp_path):
     engine = make_engine(f"sqlite:///{tmp_path}/db.sqlite")
     init_schema(engine, target=4)         # a version 4 database (its Alembic revision, v4)
     assert "agent_jobs" not in inspect(engine).get_table_names()
-    assert init_schema(engine) == 4 and SCHEMA_VERSION == 5
+    assert init_schema(engine) == 4 and SCHEMA_VERSION >= 5
     assert "agent_jobs" in inspect(engine).get_table_names()
     assert "ux_agent_jobs_open" in {i["name"] for i in inspect(engine).get_indexes("agent_jobs")}
-    with engine.begin() as conn:          # a v4 database that has the table already (made from today's models)
+    with engine.begin() as conn:          # a v4 database that has the table already (the hand-written
+        conn.execute(text("DROP TABLE game_loads"))     # migration before Alembic made it; v6's table is newer)
         conn.execute(text("UPDATE alembic_version SET version_num = 'v4'"))
     assert init_schema(engine) == 4
     engine.dispose()

@@ -12,7 +12,7 @@ from sqlalchemy import select
 from app import models as m
 from app.db import make_engine, session_factory
 from app.schema import init_schema
-from app.services import assignment, games, presence, progress
+from app.services import assignment, games, presence, progress, researcher
 from app.services import participants as pp
 from app.services.studies import open_study, register
 from app.studies import parse_study
@@ -70,7 +70,7 @@ def test_no_overlap_while_unplayed_games_remain_then_balanced(env):
     for i in range(3, 6):
         join_and_assign(study, sessions, clock, f"p{i}")
         with sessions() as db:
-            load = assignment.loads(db, study)
+            load = assignment.loads(db, study.id)
         counts = [load[g.key] for pool in study.scored_pool.values() for g in pool]
         assert max(counts) - min(counts) <= 1, counts
 
@@ -134,8 +134,8 @@ def test_concurrent_joins_do_not_take_the_same_game(env):
 
 def test_the_study_row_is_locked_once_per_transaction(tmp_path):
     """On PostgreSQL `lock_study` runs its SELECT ... FOR NO KEY UPDATE once per transaction however
-    often it is called (game_api.begin_scored locks before anything else, assign_scored again),
-    and again in the session's next transaction."""
+    often it is called (an assignment's recount of released games, then the assignment), and
+    again in the session's next transaction."""
     from sqlalchemy import event
 
     from pgtest import postgres_url
@@ -144,14 +144,13 @@ def test_the_study_row_is_locked_once_per_transaction(tmp_path):
     locks = []
     event.listen(engine, "before_cursor_execute",
                  lambda conn, cur, stmt, *a: locks.append(stmt) if "FOR NO KEY UPDATE" in stmt else None)
-    study = type("S", (), {"id": "s"})()
     with session_factory(engine)() as db:
         for _ in range(3):
-            assignment.lock_study(db, study)
+            assignment.lock_study(db, "s")
         assert len(locks) == 1
         db.commit()
-        assignment.lock_study(db, study)
-        assignment.lock_study(db, type("S", (), {"id": "t"})())
+        assignment.lock_study(db, "s")
+        assignment.lock_study(db, "t")
         assert len(locks) == 3
         db.rollback()
     engine.dispose()
@@ -167,16 +166,85 @@ def test_the_study_lock_excludes_assignments_not_inserts_naming_the_study(datase
     from pgtest import postgres_url
     study, sessions, clock, engine = registered(dataset, postgres_url())
     with sessions() as holder, sessions() as other:
-        assignment.lock_study(holder, study)
+        assignment.lock_study(holder, study.id)
         other.execute(text("SET LOCAL lock_timeout = '2s'"))
         p, _, _ = pp.consent(other, study, pp.Identity("joining", "param"), clock())    # a participant row
         pp.log(other, p, "page_shown", clock())                                          # an event row
         other.commit()
         other.execute(text("SET LOCAL lock_timeout = '200ms'"))
         with pytest.raises(OperationalError, match="lock timeout"):
-            assignment.lock_study(other, study)
+            assignment.lock_study(other, study.id)
         other.rollback()
         holder.rollback()
     with sessions() as db:
         assert db.scalar(select(m.Participant.external_id)) == "joining"
+    engine.dispose()
+
+
+def kept_is_counted(study, sessions) -> Counter:
+    """The loads kept in game_loads are the ones counted from the plays (zeros aside)."""
+    with sessions() as db:
+        kept = +assignment.loads(db, study.id)
+        assert kept == +assignment.counted(db, study.id)
+    return kept
+
+
+@pytest.mark.parametrize("backend", ["sqlite", "postgresql"])
+def test_the_kept_loads_follow_every_change_that_frees_or_takes_a_game(dataset, tmp_path, backend):
+    from pgtest import postgres_url
+    url = f"sqlite:///{tmp_path}/db.sqlite" if backend == "sqlite" else postgres_url()
+    study, sessions, clock, engine = registered(dataset, url)
+    for name in ("quits", "withdrawn", "deleted", "leaves", "stays"):
+        join_and_assign(study, sessions, clock, name)
+    assert sum(kept_is_counted(study, sessions).values()) == 5 * 8
+    with sessions() as db:
+        p, _, _ = pp.consent(db, study, pp.Identity("pilot", "param"), clock(), pilot=True)
+        progress.begin_scored(db, study, p, clock())
+        db.commit()
+    assert sum(kept_is_counted(study, sessions).values()) == 5 * 8       # a pilot run takes nothing
+    with sessions() as db:
+        games.withdraw(db, pp.by_external_id(db, study.id, "quits"), clock(), study)
+        researcher.withdraw(db, pp.by_external_id(db, study.id, "withdrawn"), clock(), study)
+        researcher.delete_participant(db, pp.by_external_id(db, study.id, "deleted"), clock())
+        db.commit()
+    assert sum(kept_is_counted(study, sessions).values()) == 2 * 8
+    clock.advance(20 * 60)
+    with sessions() as db:
+        presence.touch(db, study, pp.by_external_id(db, study.id, "stays"), clock(), force=True)
+        db.commit()
+    clock.advance(11 * 60)           # "leaves" unseen for 31 minutes: released by the next arrival
+    join_and_assign(study, sessions, clock, "arrives")
+    assert sum(kept_is_counted(study, sessions).values()) == 2 * 8
+    with sessions() as db:           # back: given games again for the released slots
+        presence.touch(db, study, pp.by_external_id(db, study.id, "leaves"), clock())
+        db.commit()
+    assert sum(kept_is_counted(study, sessions).values()) == 3 * 8
+    engine.dispose()
+
+
+def test_an_assignment_never_waits_for_a_participant_another_request_holds(dataset, tmp_path):
+    """PostgreSQL: an assignment releases abandoned slots under the study's lock, but skips a
+    participant (or play) whose row another transaction holds - a request of theirs in flight -
+    instead of waiting for it while every other assignment of the study waits for the lock."""
+    from sqlalchemy import text
+
+    from pgtest import postgres_url
+    study, sessions, clock, engine = registered(dataset, postgres_url())
+    join_and_assign(study, sessions, clock, "away")
+    clock.advance(31 * 60)
+    with sessions() as busy, sessions() as db:
+        away = busy.scalar(select(m.Participant).where(m.Participant.external_id == "away")
+                           .with_for_update(key_share=True))       # e.g. their game starting
+        db.execute(text("SET LOCAL lock_timeout = '2s'"))
+        p, _, _ = pp.consent(db, study, pp.Identity("arrives", "param"), clock())
+        progress.begin_scored(db, study, p, clock())
+        db.commit()
+        assert away.state == m.PLAYING
+        busy.rollback()
+    with sessions() as db:
+        assert pp.by_external_id(db, study.id, "away").state == m.PLAYING    # skipped, not timed out
+    join_and_assign(study, sessions, clock, "later")                          # now it is released
+    with sessions() as db:
+        assert pp.by_external_id(db, study.id, "away").state == m.TIMED_OUT
+    kept_is_counted(study, sessions)
     engine.dispose()

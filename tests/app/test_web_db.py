@@ -24,7 +24,7 @@ from sqlalchemy import inspect, select, text
 from app import models as m
 from app.cli import main as airloc
 from app.db import Base, Database, make_engine, session_factory
-from app.schema import (MIGRATIONS, SCHEMA_VERSION, SchemaError, alembic_config, current_version, init_schema,
+from app.schema import (LEGACY_NEWEST, MIGRATIONS, SCHEMA_VERSION, SchemaError, alembic_config, current_version, init_schema,
                         revision)
 from app.services.records import store_trajectory, trajectory
 from model.records import GameSpec, Step, Trajectory
@@ -173,7 +173,7 @@ def test_real_legacy_database_is_bridged_with_its_data(tmp_path, version):
     engine.dispose()
 
 
-@pytest.mark.parametrize("version", range(1, SCHEMA_VERSION + 1))
+@pytest.mark.parametrize("version", range(1, LEGACY_NEWEST + 1))     # (the legacy table never held more)
 def test_legacy_database_at_each_version_is_bridged(engine, version):
     make_legacy(engine, version)
     assert "alembic_version" not in tables(engine)
@@ -192,6 +192,38 @@ def test_an_older_revision_is_upgraded(engine):
     assert "pilot" not in columns(engine, "participants") and "agent_jobs" not in tables(engine)
     assert init_schema(engine) == 3
     assert current_version(engine) == SCHEMA_VERSION and drift(engine) == []
+
+
+def test_version_6_counts_the_existing_plays_into_game_loads(engine):
+    """An existing study's loads, from its plays by assignment's rule: withdrawn participants',
+    pilot runs', practice and released plays do not count."""
+    init_schema(engine, target=5)
+    people = [(1, "playing", False), (2, "withdrawn", False), (3, "playing", True), (4, "timed_out", False)]
+    plays = [(1, "g1", False, "finished"), (1, "g2", False, "assigned"), (1, "g3", True, "finished"),
+             (2, "g1", False, "finished"), (3, "g1", False, "finished"), (4, "g1", False, "playing"),
+             (4, "g2", False, "released")]
+    with engine.begin() as c:
+        c.execute(text("INSERT INTO studies (id, title, definition, definition_sha256, dataset_hash, is_open, "
+                       "created_at, updated_at) VALUES ('s', 'S', '{}', 'h', 'h', true, :t, :t)"), {"t": T})
+        for key in ("g1", "g2", "g3"):
+            c.execute(text("INSERT INTO games (key, dataset_hash, area_id, split, start_row, start_col, goal_row, "
+                           "goal_col, max_moves, difficulty) VALUES (:k, 'h', 'a', 'test', 0, 0, 1, 1, 10, 1)"),
+                      {"k": key})
+        for pid, state, pilot in people:
+            c.execute(text("INSERT INTO participants (id, study_id, external_id, id_source, cookie_hash, state, "
+                           "completion_code, consented_at, last_seen_at, pilot) VALUES (:i, 's', :e, 'param', :e, "
+                           ":st, 'C', :t, :t, :pilot)"), {"i": pid, "e": f"p{pid}", "st": state, "t": T, "pilot": pilot})
+        for i, (pid, key, practice, status) in enumerate(plays):
+            c.execute(text("INSERT INTO plays (token, study_id, game_key, actor, actor_kind, participant_id, "
+                           "practice, ordinal, status, created_at, n_moves) VALUES (:tok, 's', :k, :a, 'human', "
+                           ":pid, :pr, :o, :st, :t, 0)"),
+                      {"tok": f"t{i}", "k": key, "a": f"p{pid}", "pid": pid, "pr": practice, "o": i, "st": status,
+                       "t": T})
+    init_schema(engine)
+    with engine.connect() as c:
+        assert dict(c.execute(text("SELECT game_key, holders FROM game_loads WHERE study_id = 's'")).all()) == \
+            {"g1": 2, "g2": 1}
+    assert drift(engine) == []
 
 
 def test_migrations_run_in_order_and_newer_databases_are_refused(tmp_path, engine):
@@ -222,7 +254,7 @@ def test_a_legacy_database_newer_than_the_code_is_refused(engine):
 @pytest.mark.parametrize("legacy", [False, True])
 def test_failed_migration_leaves_the_database_as_it_was(tmp_path, engine, legacy):
     """One transaction: the bridge from schema_version, each revision and the stamp, or none."""
-    make_legacy(engine, SCHEMA_VERSION) if legacy else init_schema(engine)
+    make_legacy(engine, LEGACY_NEWEST) if legacy else init_schema(engine)
     nxt = SCHEMA_VERSION + 1
     folder = migrations_with(tmp_path, **{revision(nxt): 'op.add_column("plays", sa.Column("half", sa.String(5)))\n'
                                                          'raise RuntimeError("boom")'})
@@ -230,12 +262,13 @@ def test_failed_migration_leaves_the_database_as_it_was(tmp_path, engine, legacy
         init_schema(engine, target=nxt, script_location=folder)
     assert "half" not in columns(engine, "plays")
     if legacy:
-        assert legacy_version(engine) == SCHEMA_VERSION and "alembic_version" not in tables(engine)
+        assert legacy_version(engine) == LEGACY_NEWEST and "alembic_version" not in tables(engine)
     else:
         assert current_version(engine) == SCHEMA_VERSION
     with pytest.raises(SchemaError, match=f"no migration to schema version {nxt + 1}"):
         init_schema(engine, target=nxt + 1)
-    assert init_schema(engine) == SCHEMA_VERSION     # the real code still starts on it
+    assert init_schema(engine) == (LEGACY_NEWEST if legacy else SCHEMA_VERSION)   # the real code still starts on it
+    assert current_version(engine) == SCHEMA_VERSION
 
 
 def test_processes_starting_together_create_the_schema_once(tmp_path, url):
