@@ -80,6 +80,10 @@ class ReinforceArgs:
     """T, moves per training game"""
     entropy: float = 0.0
     """entropy bonus coefficient (0: none, as the thesis)"""
+    baseline: Literal["none", "value"] = "none"
+    """value: subtract a learned state value from the returns before normalising them (a linear
+    critic on the LSTM's state, detached, and the move's index; trained by squared error on the
+    returns, beside the policy); none: the normalisation alone, as the thesis"""
     norm_group: Literal["initial", "current", "none"] = "initial"
     """return normalisation groups: the game's initial distance, the distance left at each move
     (the text and the original code), or no normalisation (see the module docstring)"""
@@ -193,12 +197,14 @@ class GameSampler:
 
 
 # -- playing a batch ----------------------------------------------------------------------------
-def rollout(policy: AirLocPolicy, env: BatchedEnv, embed, gen: torch.Generator | None, greedy: bool = False):
+def rollout(policy: AirLocPolicy, env: BatchedEnv, embed, gen: torch.Generator | None, greedy: bool = False,
+            hidden: bool = False):
     """Play the games env was reset with to the end. Returns per-move tensors [B, T]:
     logp (of the move taken), entropy, reward, valid (the game was still on), dist (to the goal
-    where the move was chosen); and success [B]."""
+    where the move was chosen); and success [B]; with `hidden`, also the LSTM's output after
+    each move's input, [B, T, hidden] (what the value baseline reads)."""
     B, T = len(env.area), env.max_moves
-    logps, ents, rews, valids, dists = [], [], [], [], []
+    logps, ents, rews, valids, dists, hs = [], [], [], [], [], []
     embed.reset(env)
     state = None
     for _ in range(T):
@@ -206,6 +212,8 @@ def rollout(policy: AirLocPolicy, env: BatchedEnv, embed, gen: torch.Generator |
             break
         e, l = embed(env)
         logits, _, state = policy.core(e, l, env.pos, state)
+        if hidden:
+            hs.append(state[0][0])
         logp_all = F.log_softmax(logits, -1)
         if greedy:
             a = logits.argmax(-1)
@@ -219,8 +227,26 @@ def rollout(policy: AirLocPolicy, env: BatchedEnv, embed, gen: torch.Generator |
         rews.append(r)
         valids.append(active)
     st = lambda xs: torch.stack(xs, 1)  # noqa: E731
-    return {"logp": st(logps), "entropy": st(ents), "reward": st(rews), "valid": st(valids),
-            "dist": st(dists), "success": env.success.clone()}
+    out = {"logp": st(logps), "entropy": st(ents), "reward": st(rews), "valid": st(valids),
+           "dist": st(dists), "success": env.success.clone()}
+    if hidden:
+        out["hidden"] = st(hs)
+    return out
+
+
+class ValueBaseline(torch.nn.Module):
+    """--baseline value: V(h_t, t / T), an estimate of the return G[b, t] from the LSTM's output
+    at move t (detached: the critic does not shape the policy's memory) and the move's index (the
+    moves left bound the return). Linear: a baseline only has to remove what the state predicts."""
+
+    def __init__(self, hidden: int, max_moves: int):
+        super().__init__()
+        self.max_moves = max_moves
+        self.fc = torch.nn.Linear(hidden + 1, 1)
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        t = torch.arange(h.shape[1], device=h.device, dtype=h.dtype) / self.max_moves
+        return self.fc(torch.cat([h.detach(), t.expand(h.shape[0], -1)[..., None]], -1))[..., 0]
 
 
 @torch.no_grad()
@@ -320,6 +346,12 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
         rest = [p for n, p in policy.named_parameters() if not n.startswith(("seg_net.", "patch_emb."))]
         opt = torch.optim.Adam([{"params": rest, "base_lr": args.lr},
                                 {"params": emb, "lr": args.embedder_lr, "base_lr": args.embedder_lr}], lr=args.lr)
+    critic = copt = None
+    if args.baseline == "value":
+        if not cfg.use_lstm:
+            raise ValueError("--baseline value reads the LSTM's state: not with --no-lstm")
+        critic = ValueBaseline(cfg.hidden, args.max_moves).to(dev)
+        copt = torch.optim.Adam(critic.parameters(), lr=args.lr)
     gen = torch.Generator().manual_seed(args.seed)
 
     # Environments over the training and validation areas, and their embeddings.
@@ -350,10 +382,19 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
     # the training numbers averaged since the last validation point (saved too: a run stopped
     # between two validation points logs the same averages when resumed)
     stats = {"loss": 0.0, "success": 0.0, "return": 0.0, "entropy": 0.0, "n": 0}
-    book = Bookkeeper(run, "agent", cfg, policy, opt, gen, meta, model_key="policy",
-                      extra_state=lambda: {"stats": dict(stats)})
+    if critic is not None:
+        stats["value_loss"] = 0.0
+
+    def extra_state():
+        more = {} if critic is None else {"critic": critic.state_dict(), "critic_opt": copt.state_dict()}
+        return {"stats": dict(stats), **more}
+
+    book = Bookkeeper(run, "agent", cfg, policy, opt, gen, meta, model_key="policy", extra_state=extra_state)
     saved = book.resume(state)
     stats = {**stats, **saved.get("stats", {})}   # a state saved before they were: from the point it stopped
+    if critic is not None and "critic" in saved:
+        critic.load_state_dict(saved["critic"])
+        copt.load_state_dict(saved["critic_opt"])
 
     def train_mode():
         policy.train()
@@ -370,23 +411,35 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
             step_lr(opt, args.lr, args.lr_drop, args.iters, book.it)
             area, start, goal, flip = games.sample(args.batch, gen)
             train_env.reset(area, start, goal, flip)
-            ro = rollout(policy, train_env, train_embed, gen)
+            ro = rollout(policy, train_env, train_embed, gen, hidden=critic is not None)
             valid = ro["valid"]
             G = discounted_returns(ro["reward"], args.gamma)
+            R, value_loss = G, None     # what is normalised: the returns, or G - V with the baseline
+            if critic is not None:
+                step_lr(copt, args.lr, args.lr_drop, args.iters, book.it)
+                V = critic(ro["hidden"])
+                value_loss = ((V - G) ** 2 * valid).sum() / valid.sum()
+                R = G - V.detach()
             if args.norm_group == "none":
-                A = G
+                A = R
             else:
                 # each move's group: its game's initial distance, or the distance left where it was chosen
                 group = train_env.difficulty if args.norm_group == "initial" else ro["dist"]
                 if args.norm_cap:
                     group = group.clamp(max=args.norm_cap)   # distances >= cap: one group (original code: 6)
-                A = normalise_returns(G, valid, group)
+                A = normalise_returns(R, valid, group)
             n_moves = valid.sum()
             loss = -(ro["logp"] * A * valid).sum() / n_moves
             if args.entropy:
                 loss = loss - args.entropy * (ro["entropy"] * valid).sum() / n_moves
             opt.zero_grad()
-            loss.backward()
+            if value_loss is not None:
+                copt.zero_grad()
+                (loss + value_loss).backward()     # (disjoint parameters: the critic's input is detached)
+                copt.step()
+                stats["value_loss"] += value_loss.item()
+            else:
+                loss.backward()
             opt.step()
             book.step()
             stats["loss"] += loss.item()

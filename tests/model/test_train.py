@@ -253,13 +253,15 @@ def _agent_args(ds, emb, tmp_path, name, **kw):
     return reinforce.ReinforceArgs(str(ds.path), str(emb), **{**base, **kw})
 
 
-def test_agent_resume_equals_uninterrupted_and_round_trips(smooth_dataset, tmp_path):
+@pytest.mark.parametrize("kw", [{}, {"baseline": "value"}], ids=["returns", "value-baseline"])
+def test_agent_resume_equals_uninterrupted_and_round_trips(smooth_dataset, tmp_path, kw):
+    """(With the value baseline the critic and its optimiser are part of the resumable state.)"""
     emb = _untrained_embedder(smooth_dataset, tmp_path / "emb.pt")
-    full = _agent_args(smooth_dataset, emb, tmp_path, "full", iters=10, val_every=5, save_every=5)
+    full = _agent_args(smooth_dataset, emb, tmp_path, "full", iters=10, val_every=5, save_every=5, **kw)
     reinforce.train(full, progress=False)
-    half = _agent_args(smooth_dataset, emb, tmp_path, "half", iters=5, val_every=5, save_every=5)
+    half = _agent_args(smooth_dataset, emb, tmp_path, "half", iters=5, val_every=5, save_every=5, **kw)
     reinforce.train(half, progress=False)
-    reinforce.train(_agent_args(smooth_dataset, emb, tmp_path, "half", iters=10, val_every=5, save_every=5),
+    reinforce.train(_agent_args(smooth_dataset, emb, tmp_path, "half", iters=10, val_every=5, save_every=5, **kw),
                     resume=True, progress=False)
     a = checkpoint.load(tmp_path / "full" / "final.pt")
     b = checkpoint.load(tmp_path / "half" / "final.pt")
@@ -319,7 +321,8 @@ def test_short_agent_training_improves(smooth_dataset, trained_embedder, tmp_pat
 
 @pytest.mark.parametrize("variant", [dict(use_lstm=False, use_position=False, reward="per_step"),
                                      dict(freeze_embedder=False, reward="complex", norm_group="current"),
-                                     dict(seg="gt", use_rgb=False)])
+                                     dict(seg="gt", use_rgb=False),
+                                     dict(baseline="value", entropy=0.01)])
 def test_agent_variants_train_and_play(smooth_dataset, tmp_path, variant):
     seg = variant.get("seg", "none")
     emb = _untrained_embedder(smooth_dataset, tmp_path / "emb.pt", "gt" if seg != "none" else "none")
@@ -327,7 +330,7 @@ def test_agent_variants_train_and_play(smooth_dataset, tmp_path, variant):
                            progress=False)
     agent = AirLocAgent.from_checkpoint(best)
     for k, v in variant.items():
-        if k not in ("reward", "norm_group"):
+        if k not in ("reward", "norm_group", "baseline", "entropy"):     # (training settings, not the agent's)
             assert getattr(agent.cfg, k) == v
     gm = smooth_dataset.games("val")[0]
     traj = play(agent, context_for(smooth_dataset, gm), gm)
@@ -415,3 +418,21 @@ def test_cli_trains_and_reports(smooth_dataset, tmp_path, capsys):
     assert "--resume" in capsys.readouterr().err
     assert main(["train", "agent", ds, "--embedder", str(tmp_path / "nope.pt"), "--quiet"]) == 2
     assert "no such checkpoint" in capsys.readouterr().err
+
+
+def test_the_value_baseline_learns_the_returns_and_leaves_the_policy_gradient_its_own():
+    """The critic's squared error falls on returns it can predict (here: from the move's index),
+    and its gradient never reaches the LSTM state it reads (detached)."""
+    torch.manual_seed(0)
+    critic = reinforce.ValueBaseline(hidden=4, max_moves=10)
+    opt = torch.optim.Adam(critic.parameters(), lr=0.1)
+    h = torch.randn(16, 10, 4, requires_grad=True)
+    G = -(10 - torch.arange(10.0)).expand(16, -1)          # -1 per move left
+    first = None
+    for _ in range(600):
+        loss = ((critic(h) - G) ** 2).mean()
+        first = loss.item() if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert loss.item() < 0.05 * first and h.grad is None
