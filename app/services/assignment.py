@@ -136,10 +136,11 @@ def assign_scored(db: Session, study: LoadedStudy, p: m.Participant, now: dateti
                   rng: random.Random = _rng) -> int:
     """Give `p` scored games up to the study's mix (all of it at first, the released part on
     return); how many. The participant's own state first, then the study's lock for the rest."""
+    spec = lambda x: study.by_key.get(x.game_key) or x.game    # noqa: E731  (the study's own games: no query)
     held = pp.scored_slots(p)
     held_keys = {x.game_key for x in held}
-    held_by_d = Counter(x.game.difficulty for x in held)
-    seen_areas = {x.game.area_id for x in p.plays}
+    held_by_d = Counter(spec(x).difficulty for x in held)
+    seen_areas = {spec(x).area_id for x in p.plays}
     start = max((x.ordinal for x in p.plays), default=-1) + 1
     db.flush()                            # (the caller's changes, before the lock)
 
