@@ -4,10 +4,6 @@ Per move: the embedder sees (current patch, goal patch) and gives a hidden vecto
 direction logits l; x = e + PE(position); the recurrent core reads x (and l, when
 `logits_in_input`); the head's 8 outputs (+ l, when `residual`) are the move logits.
 Every option of the thesis's ablations is a switch in `AgentConfig`.
-
-The pair network may also be a relative-offset classifier (the Global baseline's: one logit per
-offset between two cells of the grid, 80 for 5x5), which can say that the goal is not a
-neighbour; the core then reads all its logits and the residual adds those of the 8 neighbours.
 """
 
 from __future__ import annotations
@@ -18,10 +14,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from model.nets.embedder import EmbedderConfig, PairEmbedder, relative_offsets
+from model.nets.embedder import EmbedderConfig, PairEmbedder
 from model.nets.position import PositionConfig, encode
 from model.nets.unet import UNet, UNetConfig
-from model.rules import ACTIONS
 
 SEG_MODES = ("none", "gt", "unet")
 
@@ -76,7 +71,6 @@ class AirLocPolicy(nn.Module):
         else:
             self.ff = nn.Sequential(nn.Linear(n_in, cfg.hidden), nn.ReLU())
         self.fc = nn.Linear(cfg.hidden, 8)
-        self.register_buffer("neighbours", _neighbour_logits(cfg), persistent=False)
         self.seg_net = UNet(cfg.unet or UNetConfig()) if cfg.seg == "unet" else None
         self.register_buffer("mean", torch.tensor(cfg.norm_mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(cfg.norm_std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
@@ -156,9 +150,7 @@ class AirLocPolicy(nn.Module):
         else:
             h, state = self._lstm_cell(x, state)
         head = self.fc(h)
-        if not self.cfg.residual:
-            return head, head, state
-        return head + (l if self.neighbours is None else l.index_select(1, self.neighbours)), head, state
+        return (head + l if self.cfg.residual else head), head, state
 
     def _lstm_cell(self, x: torch.Tensor, state):
         """nn.LSTM's step for one layer, written out with its weights and gate order."""
@@ -195,19 +187,6 @@ class AirLocPolicy(nn.Module):
         l = F.linear(e, emb.fc_out.weight, emb.fc_out.bias)
         logits, head, state = self.core(e, l, position, state, position_code)
         return logits, state, {"embedder_logits": l, "head": head}
-
-
-def _neighbour_logits(cfg: AgentConfig) -> torch.Tensor | None:
-    """Where the 8 moves' logits are among the pair network's: None for an embedder (its outputs
-    are the moves, in order); for an offset classifier, the indices of the moves' offsets."""
-    n_out = cfg.embedder.n_out
-    if n_out == len(ACTIONS):
-        return None
-    offsets = relative_offsets(cfg.grid_rows, cfg.grid_cols)
-    if n_out != len(offsets):
-        raise ValueError(f"a pair network with {n_out} outputs is neither an embedder (8 moves) nor an offset "
-                         f"classifier of the {cfg.grid_rows}x{cfg.grid_cols} grid ({len(offsets)} offsets)")
-    return torch.tensor([offsets.index(tuple(a)) for a in ACTIONS])
 
 
 def _units(double, x: torch.Tensor) -> torch.Tensor:

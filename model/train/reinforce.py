@@ -55,9 +55,7 @@ class ReinforceArgs:
     dataset: str
     """prepared dataset (folder, or name under datasets/); trains on its train split"""
     embedder: str
-    """pretrained pair network: an embedder checkpoint (kind "embedder", airloc train embedder), or
-    a Global offset classifier (kind "global", airloc train global), whose logits over every
-    offset can say that the goal is not a neighbour (the residual adds its 8 neighbours')"""
+    """pretrained embedder checkpoint, kind "embedder" (airloc train embedder)"""
     unet: str = ""
     """U-Net checkpoint, for --seg unet (airloc train unet)"""
     preset: Literal["default", "thesis", "authors-code"] = "default"
@@ -280,7 +278,7 @@ def val_games(ds: PreparedDataset, split_indices: list[int], max_moves: int):
 
 # -- the agent's config from the pretrained parts -----------------------------------------------
 def agent_config(args: ReinforceArgs, grid: Grid):
-    net, ecfg, emeta = load_pair_network(args.embedder)          # (an embedder or an offset classifier)
+    net, ecfg, emeta = load_pair_network(args.embedder, "embedder")
     want = "gt" if args.seg in ("gt", "unet") else "none"
     if ecfg.seg != want:
         raise ValueError(f"seg={args.seg!r} needs an embedder trained with seg={want!r}; "

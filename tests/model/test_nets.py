@@ -170,19 +170,3 @@ def test_relative_offsets():
     offs = relative_offsets(5, 5)
     assert len(offs) == 80 and (0, 0) not in offs and offs[0] == (-4, -4) and offs[-1] == (4, 4)
     assert len(relative_offsets(7, 7)) == 168
-
-
-def test_an_offset_classifier_as_the_embedder_adds_its_neighbours_logits():
-    """A pair network with one logit per relative offset (the Global classifier's) can be the
-    agent's embedder: the core reads all 80, the residual adds the 8 neighbours' in move order."""
-    from model.rules import ACTIONS
-    torch.manual_seed(0)
-    pol = AirLocPolicy(AgentConfig(embedder=EmbedderConfig(n_out=80), lstm_step="cell")).eval()
-    offsets = relative_offsets(5, 5)
-    assert [offsets[i] for i in pol.neighbours.tolist()] == list(ACTIONS)
-    e, l = torch.randn(3, 256), torch.randn(3, 80)
-    logits, head, _ = pol.core(e, l, torch.tensor([[0, 0], [2, 2], [4, 1]]))
-    assert torch.allclose(logits - head, l[:, pol.neighbours])
-    assert AirLocPolicy(AgentConfig()).neighbours is None         # an embedder's outputs are the moves
-    with pytest.raises(ValueError, match="neither an embedder"):
-        AirLocPolicy(AgentConfig(embedder=EmbedderConfig(n_out=24)))

@@ -367,12 +367,6 @@ def test_global_classifier_and_agent(smooth_dataset, trained_embedder, tmp_path)
     assert abs(np.mean([t.outcome == "success" for t in trajs]) - meta["val_acc"]) < 1e-9
     with pytest.raises(NotImplementedError, match="jump agent"):
         agent.probs(None)
-    # the offset classifier as an agent's pair network (its 80 logits in the core's input)
-    ag = reinforce.train(_agent_args(smooth_dataset, best, tmp_path, "on-offsets", iters=4, val_every=2),
-                         progress=False)
-    airloc = AirLocAgent.from_checkpoint(ag)
-    assert airloc.cfg.embedder.n_out == 80 and airloc.policy.neighbours is not None
-    assert play(airloc, context_for(smooth_dataset, games[0]), games[0]).outcome in ("success", "out_of_moves")
 
 
 def test_global_on_another_grid_keeps_the_warm_starts_normalisation(smooth_dataset, trained_embedder,
