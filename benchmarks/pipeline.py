@@ -1,6 +1,6 @@
 """Wall time of the full training pipeline on the shared Dubai data; prints JSON.
 
-    python benchmarks/pipeline.py [--dataset dubai] [--embedder-iters N] [--agent-iters N] [--device cpu|cuda|auto] [--quick]
+    python benchmarks/pipeline.py [--dataset dubai] [--schedule committed|default] [--embedder-iters N] [--agent-iters N] [--device cpu|cuda|auto] [--quick]
 
 Stage 1 pretrains the embedder, stage 2 trains the AiRLoc agent with REINFORCE on it, with
 the committed schedule (the defaults of `airloc train embedder` / `airloc train agent`, the
@@ -39,6 +39,9 @@ from model.train import reinforce  # noqa: E402
 #   airloc train agent dubai --embedder ... --iters 30000 --lr 1e-3 --lr-drop 0.8 --reward per_step ...
 COMMITTED = {"embedder": dict(iters=6000, batch=256, lr=1e-3, lr_drop=0.75),
              "agent": dict(iters=30000, batch=64, lr=1e-3, lr_drop=0.8, reward="per_step")}
+# --schedule default: the agent stage on `airloc train agent`'s own defaults instead (12,000 steps,
+# lr 1e-3, 10x lower after 75 %: checkpoints/dubai/airloc-12k.pt, the ablations' reference)
+DEFAULT_AGENT = dict(iters=12000, batch=64, lr=1e-3, lr_drop=0.75, reward="per_step")
 
 
 def ensure_dubai(name: str) -> Path:
@@ -62,13 +65,18 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataset", default="dubai")
     ap.add_argument("--embedder-iters", type=int, default=COMMITTED["embedder"]["iters"])
-    ap.add_argument("--agent-iters", type=int, default=COMMITTED["agent"]["iters"])
+    ap.add_argument("--schedule", choices=["committed", "default"], default="committed",
+                    help="the agent's schedule: the committed airloc.pt's 30,000 steps (default), or "
+                         "airloc train agent's defaults, 12,000 steps (airloc-12k.pt)")
+    ap.add_argument("--agent-iters", type=int, default=None, help="(default: the schedule's)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per stage (default 1, as committed)")
     ap.add_argument("--device", choices=["auto", "cpu", "cuda"], default="cpu",
                     help="where both stages train (default cpu, as committed)")
     ap.add_argument("--quick", action="store_true", help="a few iterations per stage (smoke test)")
     ap.add_argument("--progress", action="store_true", help="show progress bars (stderr)")
     a = ap.parse_args()
+    schedule = COMMITTED["agent"] if a.schedule == "committed" else DEFAULT_AGENT
+    a.agent_iters = schedule["iters"] if a.agent_iters is None else a.agent_iters
     if a.quick:
         a.embedder_iters, a.agent_iters = 20, 20
     from model.device import resolve
@@ -85,7 +93,7 @@ def main() -> int:
     emb = emb_train.train(e_args, progress=a.progress)
     t1 = time.perf_counter()
     load1 = os.getloadavg()
-    r_args = reinforce.ReinforceArgs(str(ds), str(emb), **{**COMMITTED["agent"], "iters": a.agent_iters},
+    r_args = reinforce.ReinforceArgs(str(ds), str(emb), **{**schedule, "iters": a.agent_iters},
                                      threads=a.threads, device=a.device, run=str(out / "agent"), cache_dir="off")
     agent = reinforce.train(r_args, progress=a.progress)
     t2 = time.perf_counter()
@@ -101,7 +109,8 @@ def main() -> int:
         "embedder": {"iters": a.embedder_iters, "batch": e_args.batch, "threads": e_args.threads,
                      "wall_s": round(t1 - t0, 1), "loop_it_per_s": round(a.embedder_iters / e_train_s, 2),
                      "best_val_acc": round(checkpoint.load(emb)["meta"]["val_acc"], 4)},
-        "agent": {"iters": a.agent_iters, "batch": r_args.batch, "threads": r_args.threads,
+        "agent": {"schedule": a.schedule, "iters": a.agent_iters, "lr_drop": r_args.lr_drop,
+                  "batch": r_args.batch, "threads": r_args.threads,
                   "wall_s": round(t2 - t1, 1), "cache_and_setup_s": round(t2 - t1 - r_train_s, 1),
                   "loop_it_per_s": round(a.agent_iters / r_train_s, 2),
                   "best_val_success": round(checkpoint.load(agent)["meta"]["val_success"], 4)},
