@@ -58,7 +58,7 @@ def crop(images: torch.Tensor, which: torch.Tensor, top: torch.Tensor, left: tor
     out = torch.stack([images[w, :, t:t + size, l:l + size]
                        for w, t, l in zip(which.tolist(), top.tolist(), left.tolist())])
     if flip is not None:
-        for f in range(1, symmetry.N_FLIPS):
+        for f in range(1, symmetry.N_SYMMETRIES):     # (training flips use 1..3; a square crop takes all 8)
             sel = (flip == f).nonzero()[:, 0]
             if len(sel):
                 out[sel] = symmetry.transform(out[sel], f)
