@@ -50,7 +50,8 @@ def channel_stats(areas: torch.Tensor) -> tuple[tuple[float, ...], tuple[float, 
 def crop(images: torch.Tensor, which: torch.Tensor, top: torch.Tensor, left: torch.Tensor, size: int,
          flip: torch.Tensor | None = None) -> torch.Tensor:
     """[n, C, size, size] crops of images[which] at (top, left), each shown under its flip code
-    (model/env/symmetry.py: bit 0 mirrors left-right, bit 1 top-bottom), as a flipped area shows it.
+    (model/env/symmetry.py: bit 2 transposes, bit 0 mirrors left-right, bit 1 top-bottom), as a
+    flipped area shows it.
 
     Sliced one by one and flipped per code group: the same values as one advanced-indexing gather
     over [n, C, size, size] index tensors, 2.6x faster (12.4 -> 4.8 ms for 256 RGB patches of 48 px;

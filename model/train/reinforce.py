@@ -413,12 +413,13 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
             train_env.reset(area, start, goal, flip)
             ro = rollout(policy, train_env, train_embed, gen, hidden=critic is not None)
             valid = ro["valid"]
+            n_moves = valid.sum()
             G = discounted_returns(ro["reward"], args.gamma)
             R, value_loss = G, None     # what is normalised: the returns, or G - V with the baseline
             if critic is not None:
                 step_lr(copt, args.lr, args.lr_drop, args.iters, book.it)
                 V = critic(ro["hidden"])
-                value_loss = ((V - G) ** 2 * valid).sum() / valid.sum()
+                value_loss = ((V - G) ** 2 * valid).sum() / n_moves
                 R = G - V.detach()
             if args.norm_group == "none":
                 A = R
@@ -428,7 +429,6 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
                 if args.norm_cap:
                     group = group.clamp(max=args.norm_cap)   # distances >= cap: one group (original code: 6)
                 A = normalise_returns(R, valid, group)
-            n_moves = valid.sum()
             loss = -(ro["logp"] * A * valid).sum() / n_moves
             if args.entropy:
                 loss = loss - args.entropy * (ro["entropy"] * valid).sum() / n_moves
