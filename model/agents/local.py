@@ -44,8 +44,9 @@ def embedder_config(cfg) -> EmbedderConfig:
 class LocalAgent(Agent):
     def __init__(self, embedder: PairEmbedder, name: str = "local", norm_mean=_DEFAULTS.norm_mean,
                  norm_std=_DEFAULTS.norm_std, off_area_fill=_DEFAULTS.off_area_fill, meta: dict | None = None):
-        if embedder.cfg.n_out != N_ACTIONS:
-            raise ValueError(f"the Local agent needs an 8-way embedder, this one has {embedder.cfg.n_out} outputs")
+        if embedder.cfg.n_out != N_ACTIONS + embedder.cfg.far:
+            raise ValueError(f"the Local agent needs an 8-way embedder (+ the 'not a neighbour' class), "
+                             f"this one has {embedder.cfg.n_out} outputs")
         if embedder.cfg.in_channels not in (3, 4):
             raise ValueError(f"embedder has {embedder.cfg.in_channels} input channels; expected 3 (RGB) "
                              f"or 4 (RGB + building mask)")
@@ -80,7 +81,7 @@ class LocalAgent(Agent):
     @torch.inference_mode()
     def logits(self, obs: Observation) -> torch.Tensor:
         _, logits = self.embedder(self._prepare(obs.patch, obs.patch_mask), self._prepare(obs.goal, obs.goal_mask))
-        return logits[0]
+        return logits[0, :N_ACTIONS]   # the directions (an embedder's 9th class, "not a neighbour", is no move)
 
     def probs(self, obs: Observation) -> np.ndarray:
         return torch.softmax(self.logits(obs).double(), -1).numpy()

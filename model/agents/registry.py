@@ -321,8 +321,9 @@ def committed_checkpoints(root: Path | None = None) -> list[CheckpointEntry]:
         e = CheckpointEntry(p, ck["kind"], ck["meta"])
         agent_kind = CHECKPOINT_KIND_TO_AGENT.get(ck["kind"])
         cfg = ck["config"]
-        if agent_kind == "local" and getattr(getattr(cfg, "embedder", cfg), "n_out", 8) != 8:
-            agent_kind = None     # an embedder whose head is not the 8 directions
+        net = getattr(cfg, "net", None) or getattr(cfg, "embedder", cfg)
+        if agent_kind == "local" and getattr(net, "n_out", 8) != 8 + getattr(net, "far", False):
+            agent_kind = None     # an embedder whose head is not the 8 directions (+ "not a neighbour")
         if agent_kind:
             shown = _display_path(p)
             e.specs.append(f"{agent_kind}:{shown}")

@@ -25,6 +25,13 @@ class EmbedderConfig:
     patch: int = 48
     latent: int = 256
     n_out: int = 8           # 8 neighbour directions; 80 relative offsets for the Global baseline
+    # True: a 9th output, after the 8 directions, says "the goal is not a neighbour" (2+ moves
+    # away). The 8 direction logits keep their meaning; the agent and Local read those.
+    far: bool = False
+
+    def __post_init__(self):
+        if self.far and self.n_out != 9:
+            raise ValueError(f"an embedder with the 'not a neighbour' class has 9 outputs, not {self.n_out}")
 
 
 class ConvUnit(nn.Module):

@@ -2,7 +2,9 @@
 
 Per move: the embedder sees (current patch, goal patch) and gives a hidden vector e and 8
 direction logits l; x = e + PE(position); the recurrent core reads x (and l, when
-`logits_in_input`); the head's 8 outputs (+ l, when `residual`) are the move logits.
+`logits_in_input`); the head's 8 outputs (+ l's 8 direction logits, when `residual`) are the
+move logits. An embedder with the "not a neighbour" class (EmbedderConfig.far) gives 9 logits:
+the core reads all 9, the residual adds the 8 directions.
 Every option of the thesis's ablations is a switch in `AgentConfig`.
 """
 
@@ -150,7 +152,7 @@ class AirLocPolicy(nn.Module):
         else:
             h, state = self._lstm_cell(x, state)
         head = self.fc(h)
-        return (head + l if self.cfg.residual else head), head, state
+        return (head + l[..., :8] if self.cfg.residual else head), head, state
 
     def _lstm_cell(self, x: torch.Tensor, state):
         """nn.LSTM's step for one layer, written out with its weights and gate order."""

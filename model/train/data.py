@@ -92,10 +92,12 @@ class PairSampler:
     """Random (current, goal) patch pairs whose goal lies `offsets[label]` grid strides away.
 
     `aligned=False`: the current patch's top-left is any pixel that keeps both patches inside
-    the area; `aligned=True`: only grid cells (the game's own pairs)."""
+    the area; `aligned=True`: only grid cells (the game's own pairs). `classes`: the label of
+    each offset (offsets may share one, if a flip maps them all into one class); None: the
+    offset's index."""
 
     def __init__(self, data: SplitData, offsets: list[tuple[int, int]], weights: torch.Tensor | None = None,
-                 aligned: bool = False, flips: bool = True):
+                 aligned: bool = False, flips: bool = True, classes: torch.Tensor | None = None):
         self.data, self.offsets, self.aligned, self.flips = data, offsets, aligned, flips
         g = data.grid
         self.P, self.stride, self.A = g.patch, g.stride, g.area_px
@@ -103,6 +105,12 @@ class PairSampler:
         self.weights = (torch.full((len(offsets),), 1.0 / len(offsets), dtype=torch.float64)
                         if weights is None else weights.double())
         self.flip_table = flip_offsets(offsets)
+        if classes is not None:
+            flipped = classes[self.flip_table]      # [4, K]: the class that offset k's pair shows under each flip
+            if len(classes) != len(offsets) or any(len(set(flipped[f, classes == c].tolist())) != 1
+                                                   for f in range(len(flipped)) for c in set(classes.tolist())):
+                raise ValueError("each offset needs one class, and a flip must map a class's offsets into one class")
+            self.flip_table = flipped
         self.grid_tops = torch.tensor([g.box((r, 0))[0] for r in range(g.rows)])
         self.grid_lefts = torch.tensor([g.box((0, c))[1] for c in range(g.cols)])
 

@@ -1,7 +1,8 @@
 """Pretrain the pair patch embedder: which of the 8 neighbours is the goal patch? (`airloc train embedder`)
 
 Self-supervised on the training split: a batch of (current, goal) pairs one grid stride apart
-in a random direction, cut at random pixel positions (see model/train/data.py), randomly
+in a random direction (with --far F, a fraction F of the pairs lie 2+ strides apart instead and
+form a 9th class, "not a neighbour"), cut at random pixel positions (see model/train/data.py), randomly
 flipped; cross-entropy on the direction; Adam. Validation accuracy is measured on every
 grid-aligned neighbour pair of the validation split's areas (no flips), and the checkpoint
 with the best validation accuracy is kept. The same loop trains the Global baseline's
@@ -21,7 +22,7 @@ import torch.nn.functional as F
 from model.data.dataset import PreparedDataset
 from model.device import resolve as resolve_device
 from model.rules import ACTIONS
-from model.nets.embedder import EmbedderConfig, EmbedderModelConfig, PairEmbedder, load_pair_network
+from model.nets.embedder import EmbedderConfig, EmbedderModelConfig, PairEmbedder, load_pair_network, relative_offsets
 from model.paths import resolve_dataset
 from model.train.data import PairSampler, SplitData, channel_stats, grid_pairs, load_split
 from model.train.runs import Bookkeeper, Run, command_line, run_folder, step_lr
@@ -45,6 +46,10 @@ class EmbedderArgs:
     """cut pairs at any pixel position, or on grid cells only"""
     flips: bool = True
     """random flips of both patches and the label (--no-flips: no flip augmentation)"""
+    far: float = 0.0
+    """fraction of training pairs whose goal is 2+ grid strides away (any such offset inside the
+    grid, uniformly), labelled with a 9th class "not a neighbour" (0: the 8-way embedder). Validation
+    then selects on the balanced accuracy over the 9 classes"""
     val_every: int = 250
     """validate every N steps"""
     save_every: int = 500
@@ -65,6 +70,12 @@ class EmbedderArgs:
 def neighbour_offsets() -> list[tuple[int, int]]:
     """The 8 classes, in the action order: class k means the goal is one move `k` away."""
     return list(ACTIONS)
+
+
+def far_offsets(rows: int, cols: int) -> list[tuple[int, int]]:
+    """Every offset between two cells of the grid that is not a neighbour's (Chebyshev distance 2+):
+    the pairs of the "not a neighbour" class."""
+    return [o for o in relative_offsets(rows, cols) if max(abs(o[0]), abs(o[1])) >= 2]
 
 
 def init_weights(net: PairEmbedder) -> None:
@@ -93,11 +104,38 @@ def accuracy_on(net: PairEmbedder, cfg: EmbedderModelConfig, pairs, batch: int =
     return {"val_acc": correct / len(label), "val_loss": loss / len(label)}
 
 
+def far_accuracy_on(net: PairEmbedder, cfg: EmbedderModelConfig, pairs, batch: int = 2048) -> dict:
+    """Validation of a 9-class embedder (labels 0-7 directions, 8 "not a neighbour"): `val_acc` the
+    balanced accuracy over the 9 classes (what selects the checkpoint); `val_acc8` the 8-way
+    accuracy of the direction logits on the neighbour pairs (the 8-way embedder's `val_acc`);
+    `val_near` / `val_far`: neighbour pairs not called far / far pairs called far."""
+    cur, goal, label, cm, gm = pairs
+    dev = next(net.parameters()).device
+    pred, pred8, loss = [], [], 0.0
+    with torch.no_grad():
+        for i in range(0, len(label), batch):
+            s = slice(i, i + batch)
+            _, logits = net(cfg.prepare(cur[s], cm[s] if cm is not None else None).to(dev),
+                            cfg.prepare(goal[s], gm[s] if gm is not None else None).to(dev))
+            loss += float(F.cross_entropy(logits, label[s].to(dev), reduction="sum"))
+            pred.append(logits.argmax(1).cpu())
+            pred8.append(logits[:, :8].argmax(1).cpu())
+    pred, pred8 = torch.cat(pred), torch.cat(pred8)
+    near = label < 8
+    recall = [float((pred[label == k] == k).float().mean()) for k in range(9) if (label == k).any()]
+    return {"val_acc": sum(recall) / len(recall), "val_loss": loss / len(label),
+            "val_acc8": float((pred8[near] == label[near]).float().mean()),
+            "val_near": float((pred[near] < 8).float().mean()), "val_far": float((pred[~near] == 8).float().mean())}
+
+
 def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weights: torch.Tensor | None,
                           validate: Callable[[PairEmbedder, EmbedderModelConfig, SplitData], dict],
                           resume: bool = False, overwrite: bool = False, progress: bool = True,
-                          init_from: str = "", jumps: str = "inside", meta_extra: dict | None = None) -> Path:
+                          init_from: str = "", jumps: str = "inside", meta_extra: dict | None = None,
+                          classes: torch.Tensor | None = None) -> Path:
     """The shared loop. Returns the path of the best checkpoint (by validation `val_acc`).
+    `classes`: the class of each offset (several offsets may share one: the 9-class embedder's
+    "not a neighbour"); None: one class per offset;
     `init_from`: start from another pair network's weights (all but the output layer);
     `jumps`: the Global agent's jump set, recorded in the config (kind "global" only);
     `meta_extra`: more entries for the checkpoints' meta (the preset).
@@ -114,8 +152,10 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
     # A warm start keeps the normalisation its weights were trained with (a 5x5 embedder's, on
     # a 7x7 import of the same images, say); a cold start takes this training split's.
     mean, std = (ocfg.norm_mean, ocfg.norm_std) if ocfg is not None else channel_stats(train.areas)
+    n_out = len(offsets) if classes is None else int(classes.max()) + 1
+    far = kind == "embedder" and n_out == len(neighbour_offsets()) + 1
     cfg = EmbedderModelConfig(net=EmbedderConfig(in_channels=4 if args.seg == "gt" else 3, patch=g.patch,
-                                                 n_out=len(offsets)),
+                                                 n_out=n_out, far=far),
                               norm_mean=mean, norm_std=std, seg=args.seg,
                               grid_rows=g.rows, grid_cols=g.cols, grid_gap=g.gap, jumps=jumps)
     run, state = Run.start(run_folder(kind, args, ds.name), args, resume=resume, overwrite=overwrite)
@@ -131,7 +171,7 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
     net.to(dev)   # initialised on the CPU: the same initial weights on every device
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     gen = torch.Generator().manual_seed(args.seed)
-    sampler = PairSampler(train, offsets, weights, aligned=args.offsets == "grid", flips=args.flips)
+    sampler = PairSampler(train, offsets, weights, aligned=args.offsets == "grid", flips=args.flips, classes=classes)
     meta = {"dataset": ds.name, "dataset_hash": ds.hash, "split": "train", "command": command_line(),
             "train_args": asdict(args), "run": str(run.path), **(meta_extra or {})}
     book = Bookkeeper(run, kind, cfg, net, opt, gen, meta)
@@ -168,11 +208,22 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
 
 def train(args: EmbedderArgs, resume: bool = False, overwrite: bool = False, progress: bool = True) -> Path:
     offsets = neighbour_offsets()
+    weights = classes = None
+    if not 0.0 <= args.far < 1.0:
+        raise ValueError(f"--far is a fraction of the training pairs in [0, 1), not {args.far}")
+    if args.far:
+        g = PreparedDataset.open(resolve_dataset(args.dataset)).grid
+        far = far_offsets(g.rows, g.cols)
+        weights = torch.tensor([(1 - args.far) / len(offsets)] * len(offsets) + [args.far / len(far)] * len(far))
+        classes = torch.tensor(list(range(len(offsets))) + [len(offsets)] * len(far))
+        offsets = offsets + far
     cache: dict = {}
 
     def validate(net, cfg, val):
-        if "pairs" not in cache:   # every grid-aligned neighbour pair of every validation area
-            cache["pairs"] = grid_pairs(val, offsets)
-        return accuracy_on(net, cfg, cache["pairs"])
+        if "pairs" not in cache:   # every grid-aligned pair of every validation area whose offset is a class
+            cur, goal, label, cm, gm = grid_pairs(val, offsets)
+            cache["pairs"] = (cur, goal, label if classes is None else classes[label], cm, gm)
+        return (accuracy_on if classes is None else far_accuracy_on)(net, cfg, cache["pairs"])
 
-    return train_pair_classifier(args, "embedder", offsets, None, validate, resume, overwrite, progress)
+    return train_pair_classifier(args, "embedder", offsets, weights, validate, resume, overwrite, progress,
+                                 classes=classes)

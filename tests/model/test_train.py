@@ -231,6 +231,42 @@ def test_embedder_training_learns(smooth_dataset, trained_embedder):
     assert cfg.norm_mean == channel_stats(load_split(smooth_dataset, "train").areas)[0]
 
 
+def test_the_far_class_is_learnt_and_the_agent_and_local_read_the_directions(smooth_dataset, tmp_path):
+    """--far: a 9th class "not a neighbour" for pairs 2+ strides apart. It keeps its label under
+    flips, a short run learns it, and the agent (core reads 9 logits, residual adds 8) and the
+    Local agent (8 direction logits) are built from it and play."""
+    from model.agents.local import LocalAgent
+    from model.train.data import grid_pairs
+
+    g = smooth_dataset.grid
+    far = emb_train.far_offsets(g.rows, g.cols)
+    assert len(far) == 72 and all(max(abs(a), abs(b)) >= 2 for a, b in far)
+    offsets = emb_train.neighbour_offsets() + far
+    classes = torch.tensor(list(range(8)) + [8] * len(far))
+    s = PairSampler(load_split(smooth_dataset, "train"), offsets, classes=classes)
+    _, _, label, _, _ = s.sample(512, torch.Generator().manual_seed(0))
+    assert label.max() == 8 and abs(float((label == 8).float().mean()) - 72 / 80) < 0.05
+    with pytest.raises(ValueError, match="into one class"):
+        PairSampler(load_split(smooth_dataset, "train"), offsets, classes=torch.arange(80) % 9)
+
+    path, _ = _embedder(smooth_dataset, tmp_path, iters=150, far=0.33)
+    net, cfg, meta = load_pair_network(path, "embedder")
+    assert cfg.net.far and cfg.net.n_out == 9 and meta["train_args"]["far"] == 0.33
+    cur, goal, lab, _, _ = grid_pairs(load_split(smooth_dataset, "val"), offsets)
+    v = emb_train.far_accuracy_on(net, cfg, (cur, goal, classes[lab], None, None))
+    assert v["val_far"] > 0.6 and v["val_acc8"] > 0.3, v
+    with pytest.raises(ValueError, match="--far"):
+        _embedder(smooth_dataset, tmp_path, iters=1, far=1.0)
+
+    best = reinforce.train(_agent_args(smooth_dataset, path, tmp_path, "far-agent", iters=4, val_every=2), progress=False)
+    agent = AirLocAgent.from_checkpoint(best)
+    assert agent.cfg.embedder.far and agent.policy.rnn.input_size == 256 + 9
+    gm = smooth_dataset.games("val")[0]
+    for a in (agent, LocalAgent.from_checkpoint(path)):
+        traj = play(a, context_for(smooth_dataset, gm), gm)
+        assert traj.outcome in ("success", "out_of_moves")
+
+
 def test_resume_equals_uninterrupted_run(smooth_dataset, tmp_path):
     full = emb_train.EmbedderArgs(str(smooth_dataset.path), iters=6, batch=16, val_every=3, save_every=3,
                                   threads=1, run=str(tmp_path / "full"))
