@@ -58,7 +58,10 @@ POINTS: tuple[Point, ...] = (
           True, f"{RUN_CONFIG}: RL_freeze_patch_embedder = True; the released agent's patch_emb.* equal the "
                 "released embedder bit for bit and its info.json counts 536,584 trainable parameters, the "
                 "LSTM and head only (WEIGHTS.md section 1)",
-          "not measured for fine-tuning throughout RL (no such run here). The one fine-tuned checkpoint, "
+          "not measured to the end for fine-tuning throughout RL: one seed with the embedder at the agent's "
+          "lr 1e-3 scored 0.44-0.55 at steps 1,000-3,250 against the frozen seeds' 0.66-0.75 (stopped); one at `--embedder-lr "
+          "1e-4` ran 1-3 points below them up to step 6,500 of 12,000 (validation over 4 flips; "
+          "docs/results/ablations-val.md). The one fine-tuned checkpoint, "
           "`airloc-fine-tuned.pt`, is another setting: 600 steps at lr 1e-4 after the frozen seed-0 run took "
           "validation from 78.1 to 72.4 % (4 flips) (docs/training.md)"),
     Point("agent", "reward",
