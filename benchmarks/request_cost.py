@@ -8,7 +8,11 @@ ms whole, in the service and outside it, and in write transactions (`write_ms`: 
 time the request held the process's write lock, which every other write waits for; the queue of
 a launch is there); `arrival_ms`, one of each request up to the scored games.
 
-    python benchmarks/request_cost.py [--participants 30] [--games 12] [--postgres]
+    python benchmarks/request_cost.py [--participants 30] [--games 12] [--postgres] [--warmup 1]
+
+The first --warmup participants play untimed: what a process pays once (templates compiled,
+Python's mimetypes table read on the first static file, ~65 ms) would otherwise sit in the
+means of the first requests of each kind.
 
 Per request kind also `cpu_ms` (this process's CPU: the server's own, without the database's
 on PostgreSQL) and `statements` (SQL statements sent, each a round trip to the database); over
@@ -132,6 +136,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--participants", type=int, default=30)
     ap.add_argument("--games", type=int, default=12, help="scored games per participant")
+    ap.add_argument("--warmup", type=int, default=1, help="participants played first and not counted")
     ap.add_argument("--postgres", action="store_true",
                     help="a throwaway PostgreSQL cluster (tests/pgtest.py, as benchmarks/web_load.py) instead of SQLite")
     a = ap.parse_args()
@@ -206,13 +211,19 @@ def main() -> None:
     async def run() -> None:
         rng = random.Random(0)
         async with app.router.lifespan_context(app):
+            for i in range(a.warmup):
+                await participant(Client(app, defaultdict(float), Counter()), a.participants + i, rng)
+            for d in (inside, held, CPU, STATEMENTS):
+                d.clear()
+            start.update(t=time.perf_counter(), own=time.process_time(), db=sum(tree_cpu_s(postmaster)))
             for i in range(a.participants):
                 await participant(Client(app, whole, count), i, rng)
 
     probe_before = python_probe_ms()
-    t0, own0, db0 = time.perf_counter(), time.process_time(), sum(tree_cpu_s(postmaster))
+    start: dict = {}      # when the counted participants began (after the warm-up)
     asyncio.run(run())
-    own_s, db_s = time.process_time() - own0, sum(tree_cpu_s(postmaster)) - db0
+    t0 = start["t"]
+    own_s, db_s = time.process_time() - start["own"], sum(tree_cpu_s(postmaster)) - start["db"]
     out = {"participants": a.participants, "scored_games": a.games, "wall_s": round(time.perf_counter() - t0, 1),
            "load_average": [round(x, 2) for x in os.getloadavg()], "python": sys.version.split()[0],
            "python_probe_ms": {"before": probe_before, "after": python_probe_ms()},   # (benchmarks/machine.py)
