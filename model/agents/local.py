@@ -44,7 +44,7 @@ def embedder_config(cfg) -> EmbedderConfig:
 class LocalAgent(Agent):
     def __init__(self, embedder: PairEmbedder, name: str = "local", norm_mean=_DEFAULTS.norm_mean,
                  norm_std=_DEFAULTS.norm_std, off_area_fill=_DEFAULTS.off_area_fill, meta: dict | None = None):
-        if embedder.cfg.n_out != N_ACTIONS + embedder.cfg.far:
+        if not embedder.cfg.directions:
             raise ValueError(f"the Local agent needs an 8-way embedder (+ the 'not a neighbour' class), "
                              f"this one has {embedder.cfg.n_out} outputs")
         if embedder.cfg.in_channels not in (3, 4):

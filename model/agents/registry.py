@@ -322,7 +322,7 @@ def committed_checkpoints(root: Path | None = None) -> list[CheckpointEntry]:
         agent_kind = CHECKPOINT_KIND_TO_AGENT.get(ck["kind"])
         cfg = ck["config"]
         net = getattr(cfg, "net", None) or getattr(cfg, "embedder", cfg)
-        if agent_kind == "local" and getattr(net, "n_out", 8) != 8 + getattr(net, "far", False):
+        if agent_kind == "local" and not getattr(net, "directions", True):
             agent_kind = None     # an embedder whose head is not the 8 directions (+ "not a neighbour")
         if agent_kind:
             shown = _display_path(p)

@@ -33,6 +33,11 @@ class EmbedderConfig:
         if self.far and self.n_out != 9:
             raise ValueError(f"an embedder with the 'not a neighbour' class has 9 outputs, not {self.n_out}")
 
+    @property
+    def directions(self) -> bool:
+        """Whether the head is the 8 neighbour directions (+ "not a neighbour"): what Local plays."""
+        return self.n_out == 8 + self.far
+
 
 class ConvUnit(nn.Module):
     def __init__(self, cin: int, cout: int):

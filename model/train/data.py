@@ -106,10 +106,13 @@ class PairSampler:
                         if weights is None else weights.double())
         self.flip_table = flip_offsets(offsets)
         if classes is not None:
+            if len(classes) != len(offsets):
+                raise ValueError(f"{len(classes)} classes for {len(offsets)} offsets: each offset needs one")
             flipped = classes[self.flip_table]      # [4, K]: the class that offset k's pair shows under each flip
-            if len(classes) != len(offsets) or any(len(set(flipped[f, classes == c].tolist())) != 1
-                                                   for f in range(len(flipped)) for c in set(classes.tolist())):
-                raise ValueError("each offset needs one class, and a flip must map a class's offsets into one class")
+            for c in classes.unique():              # one class's offsets must all land in one class under a flip
+                of_c = flipped[:, classes == c]
+                if (of_c != of_c[:, :1]).any():
+                    raise ValueError("each offset needs one class, and a flip must map a class's offsets into one class")
             self.flip_table = flipped
         self.grid_tops = torch.tensor([g.box((r, 0))[0] for r in range(g.rows)])
         self.grid_lefts = torch.tensor([g.box((0, c))[1] for c in range(g.cols)])

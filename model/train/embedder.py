@@ -89,18 +89,25 @@ def init_weights(net: PairEmbedder) -> None:
     torch.nn.init.normal_(net.fc_out.weight, std=0.01)
 
 
-def accuracy_on(net: PairEmbedder, cfg: EmbedderModelConfig, pairs, batch: int = 2048) -> dict:
+def _batched_logits(net: PairEmbedder, cfg: EmbedderModelConfig, pairs, batch: int):
+    """(slice, logits) for each batch of validation `pairs`, no gradients, logits on the net's device."""
     cur, goal, label, cm, gm = pairs
     dev = next(net.parameters()).device
-    correct, loss = 0, 0.0
     with torch.no_grad():
         for i in range(0, len(label), batch):
             s = slice(i, i + batch)
             _, logits = net(cfg.prepare(cur[s], cm[s] if cm is not None else None).to(dev),
                             cfg.prepare(goal[s], gm[s] if gm is not None else None).to(dev))
-            y = label[s].to(dev)
-            correct += int((logits.argmax(1) == y).sum())
-            loss += float(F.cross_entropy(logits, y, reduction="sum"))
+            yield s, logits
+
+
+def accuracy_on(net: PairEmbedder, cfg: EmbedderModelConfig, pairs, batch: int = 2048) -> dict:
+    label = pairs[2]
+    correct, loss = 0, 0.0
+    for s, logits in _batched_logits(net, cfg, pairs, batch):
+        y = label[s].to(logits.device)
+        correct += int((logits.argmax(1) == y).sum())
+        loss += float(F.cross_entropy(logits, y, reduction="sum"))
     return {"val_acc": correct / len(label), "val_loss": loss / len(label)}
 
 
@@ -109,17 +116,12 @@ def far_accuracy_on(net: PairEmbedder, cfg: EmbedderModelConfig, pairs, batch: i
     balanced accuracy over the 9 classes (what selects the checkpoint); `val_acc8` the 8-way
     accuracy of the direction logits on the neighbour pairs (the 8-way embedder's `val_acc`);
     `val_near` / `val_far`: neighbour pairs not called far / far pairs called far."""
-    cur, goal, label, cm, gm = pairs
-    dev = next(net.parameters()).device
+    label = pairs[2]
     pred, pred8, loss = [], [], 0.0
-    with torch.no_grad():
-        for i in range(0, len(label), batch):
-            s = slice(i, i + batch)
-            _, logits = net(cfg.prepare(cur[s], cm[s] if cm is not None else None).to(dev),
-                            cfg.prepare(goal[s], gm[s] if gm is not None else None).to(dev))
-            loss += float(F.cross_entropy(logits, label[s].to(dev), reduction="sum"))
-            pred.append(logits.argmax(1).cpu())
-            pred8.append(logits[:, :8].argmax(1).cpu())
+    for s, logits in _batched_logits(net, cfg, pairs, batch):
+        loss += float(F.cross_entropy(logits, label[s].to(logits.device), reduction="sum"))
+        pred.append(logits.argmax(1).cpu())
+        pred8.append(logits[:, :8].argmax(1).cpu())
     pred, pred8 = torch.cat(pred), torch.cat(pred8)
     near = label < 8
     recall = [float((pred[label == k] == k).float().mean()) for k in range(9) if (label == k).any()]
