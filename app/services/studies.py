@@ -129,6 +129,10 @@ def study_agents(defn: StudyDefinition, ds: PreparedDataset) -> tuple[StudyAgent
         if agent.needs_masks and (ds.masks is None or ds.building_class is None):
             raise StudyError(f"{where}: agents.compare: {agent.name!r} needs building masks, and dataset "
                              f"{ds.name!r} has none")
+        try:
+            agent.check_grid(ds.grid)
+        except ValueError as e:
+            raise StudyError(f"{where}: agents.compare: {spec.text!r}: {e}") from None
         out.append(StudyAgent(agent.name, spec, registry.identity(spec)))
     return tuple(out)
 

@@ -46,7 +46,12 @@ class Agent(ABC):
     off_area_fill: tuple[float, ...] = (0.0, 0.0, 0.0)
     needs_masks: bool = False
 
+    def check_grid(self, grid: Grid) -> None:
+        """Raise ValueError where this agent cannot play games on `grid` (every agent can,
+        unless it says otherwise); a study calls it at start, `reset` at every game."""
+
     def reset(self, ctx: GameContext, rng: np.random.Generator) -> None:
+        self.check_grid(ctx.grid)
         self.ctx, self.rng = ctx, rng
 
     @abstractmethod

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from model.agents.base import Agent, GameContext, Observation
-from model.rules import N_ACTIONS, privileged_mask
+from model.rules import N_ACTIONS, Grid, privileged_mask
 
 
 def masked(p: np.ndarray, allowed: list[bool]) -> np.ndarray:
@@ -41,6 +41,9 @@ class Privileged(Agent):
         self.name = name or f"privileged-{inner.name}"
         self.off_area_fill = inner.off_area_fill
         self.needs_masks = inner.needs_masks
+
+    def check_grid(self, grid: Grid) -> None:
+        self.inner.check_grid(grid)
 
     def reset(self, ctx: GameContext, rng: np.random.Generator) -> None:
         super().reset(ctx, rng)

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from model.agents.base import Agent, GameContext, Observation
-from model.rules import Cell
+from model.rules import Cell, Grid
 from model.nets.embedder import EmbedderModelConfig, PairEmbedder, load_pair_network, relative_offsets
 
 
@@ -40,15 +40,14 @@ class GlobalAgent(Agent):
         net, cfg, meta = load_pair_network(path, "global")
         return cls(net, cfg, name or meta.get("name") or Path(path).stem, meta)
 
-    def reset(self, ctx: GameContext, rng: np.random.Generator) -> None:
+    def check_grid(self, grid: Grid) -> None:
         """Refuse a game on another grid: the classifier's classes are the offsets of its own grid
         (80 for 5x5), so on a larger grid it could not name the farther offsets, and its "inside"
         mask would be the wrong grid's; it would play, silently wrong."""
-        if (ctx.grid.rows, ctx.grid.cols) != (self.cfg.grid_rows, self.cfg.grid_cols):
+        if (grid.rows, grid.cols) != (self.cfg.grid_rows, self.cfg.grid_cols):
             raise ValueError(f"{self.name}: a Global classifier for a {self.cfg.grid_rows}x{self.cfg.grid_cols} grid "
-                             f"({len(self.offsets)} offsets) cannot play a {ctx.grid.rows}x{ctx.grid.cols} grid; "
+                             f"({len(self.offsets)} offsets) cannot play a {grid.rows}x{grid.cols} grid; "
                              f"train one on a dataset with that grid (airloc train global DATASET)")
-        super().reset(ctx, rng)
 
     @torch.no_grad()
     def offset_probs(self, obs: Observation) -> np.ndarray:

@@ -121,6 +121,36 @@ def test_demo_study_agents_build_and_play(default_dataset):
         assert s.games == 1
 
 
+def _open_on(path: Path, ds):
+    """A committed study file opened on a prepared dataset at a test's own path (its `dataset`
+    names one under datasets/, which `airloc data import` makes and a clean checkout lacks)."""
+    from app.services.studies import open_study
+    from app.studies import load_study
+
+    defn = load_study(path)
+    return open_study(defn.model_copy(update={"dataset": str(ds.path)}))
+
+
+def _check_study(study, ds, n: int, T: int) -> None:
+    """Its words and its rules agree with its grid; every agent it compares builds and plays."""
+    d = study.definition
+    assert (ds.grid.rows, ds.grid.cols) == (n, n) and d.games.max_moves == T
+    assert f"a {n} x {n} grid of squares" in d.text.instructions
+    assert f"at most {T} moves" in d.text.instructions
+    assert sum(d.games.per_difficulty.values()) == 12 and max(d.games.per_difficulty) == ds.grid.max_distance
+    game = ds.games("test", T)[0]
+    for a in study.agents:
+        s = summarize(play_unit(build(a.spec), ds, [game], ARGMAX))
+        assert s.games == 1
+
+
+def test_dubai_study_opens_on_the_dubai_import(dubai_dataset):
+    study = _open_on(PROJECT_ROOT / "studies" / "dubai.toml", dubai_dataset)
+    names = {a.name for a in study.agents}
+    assert {f"airloc-emb12k-seed{k}" for k in range(5)} <= names and "privileged-local-12k" in names
+    _check_study(study, dubai_dataset, 5, 10)
+
+
 GRIDS_RESULTS = PROJECT_ROOT / "docs" / "results" / "grids.md"
 # n: (source px per area, a float as the CLI gives it: the hash covers it; prepared px; T), docs/results/grids.md
 GRIDS = {7: (700.0, 360, 14), 9: (900.0, 464, 18)}
@@ -142,6 +172,23 @@ def dubai_grids(tmp_path_factory):
                       ImportOptions(world=world, area_px=px, grid_rows=n, grid_cols=n), progress=False)
         out[n] = PreparedDataset.open(path)
     return out
+
+
+def test_dubai_7x7_study_opens_on_the_7x7_import(dubai_grids):
+    """The 7x7 study's agents were trained on (or do not depend on) its grid: the study refuses
+    one that cannot play it, e.g. the 5x5 Global."""
+    from app.services.studies import StudyError, open_study
+    from app.studies import load_study
+
+    path, ds = PROJECT_ROOT / "studies" / "dubai-7x7.toml", dubai_grids[7]
+    study = _open_on(path, ds)
+    assert {f"airloc-7x7-seed{k}" for k in range(5)} <= {a.name for a in study.agents}
+    _check_study(study, ds, 7, GRIDS[7][2])
+    defn = load_study(path)
+    wrong = [s.replace("dubai-7x7/global.pt", "dubai/global.pt") for s in defn.agents.compare]
+    with pytest.raises(StudyError, match="5x5 grid .* cannot play a 7x7 grid"):
+        open_study(defn.model_copy(update={"dataset": str(ds.path),
+                                           "agents": defn.agents.model_copy(update={"compare": wrong})}))
 
 
 def _grids_row(n: int, agent: str) -> list[str]:
