@@ -2,8 +2,8 @@
 
 Per move: the embedder sees (current patch, goal patch) and gives a hidden vector e and 8
 direction logits l; x = e + PE(position); the recurrent core reads x (and l, when
-`logits_in_input`); the head's 8 outputs (+ l's 8 direction logits, when `residual`) are the
-move logits. An embedder with the "not a neighbour" class (EmbedderConfig.far) gives 9 logits:
+`logits_in_input`); the head's 8 outputs (+ l's 8 direction logits, when `residual`, times a
+learnt weight with `residual_weight = "learnt"`) are the move logits. An embedder with the "not a neighbour" class (EmbedderConfig.far) gives 9 logits:
 the core reads all 9, the residual adds the 8 directions.
 Every option of the thesis's ablations is a switch in `AgentConfig`.
 """
@@ -32,6 +32,9 @@ class AgentConfig:
     use_position: bool = True
     use_rgb: bool = True            # False: RGB input replaced by zeros
     residual: bool = True           # add the embedder's own logits to the head output
+    # "fixed": head + l; "learnt": head + w * l, one weight w learnt from 1 with the head (so the
+    # policy may learn how far to trust the embedder's direction, e.g. next to the goal)
+    residual_weight: str = "fixed"
     logits_in_input: bool = True    # feed the embedder's logits to the recurrent core too
     # How one move runs the LSTM (AirLocPolicy.core): "fused" = nn.LSTM (the reference,
     # bit-identical to the original release); "cell" = the gates written out, ~4x faster for one
@@ -56,6 +59,8 @@ class AgentConfig:
         if self.embedder.in_channels != want:
             raise ValueError(f"seg={self.seg!r} needs an embedder with {want} input channels, "
                              f"not {self.embedder.in_channels}")
+        if self.residual_weight not in ("fixed", "learnt"):
+            raise ValueError(f"unknown residual_weight {self.residual_weight!r}: choose fixed or learnt")
         if self.lstm_step not in ("fused", "cell"):
             raise ValueError(f"unknown lstm_step {self.lstm_step!r}: choose fused or cell")
         if self.use_position and self.position.dim != self.embedder.latent:
@@ -73,6 +78,8 @@ class AirLocPolicy(nn.Module):
         else:
             self.ff = nn.Sequential(nn.Linear(n_in, cfg.hidden), nn.ReLU())
         self.fc = nn.Linear(cfg.hidden, 8)
+        if cfg.residual and cfg.residual_weight == "learnt":
+            self.residual_w = nn.Parameter(torch.ones(()))
         self.seg_net = UNet(cfg.unet or UNetConfig()) if cfg.seg == "unet" else None
         self.register_buffer("mean", torch.tensor(cfg.norm_mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(cfg.norm_std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
@@ -152,7 +159,10 @@ class AirLocPolicy(nn.Module):
         else:
             h, state = self._lstm_cell(x, state)
         head = self.fc(h)
-        return (head + l[..., :8] if self.cfg.residual else head), head, state
+        if not self.cfg.residual:
+            return head, head, state
+        l8 = l[..., :8]
+        return head + (self.residual_w * l8 if self.cfg.residual_weight == "learnt" else l8), head, state
 
     def _lstm_cell(self, x: torch.Tensor, state):
         """nn.LSTM's step for one layer, written out with its weights and gate order."""

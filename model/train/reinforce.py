@@ -98,6 +98,8 @@ class ReinforceArgs:
     """with --fine-tune: the embedder's own Adam learning rate (0: --lr); the drop applies to it too"""
     residual: bool = True
     """--no-residual: do not add the embedder's logits to the head's"""
+    residual_weight: Literal["fixed", "learnt"] = "fixed"
+    """the residual as it is (head + l), or times one weight learnt from 1 with the head (head + w l)"""
     use_lstm: bool = field(default=True, metadata={"flag": "--no-lstm"})
     """--no-lstm: feed-forward core, no memory"""
     use_position: bool = field(default=True, metadata={"flag": "--no-position"})
@@ -303,7 +305,7 @@ def agent_config(args: ReinforceArgs, grid: Grid):
                                               freq=args.position_freq, index=args.position_index,
                                               table_rows=args.position_table or None),
                       use_lstm=args.use_lstm, use_position=args.use_position, use_rgb=args.use_rgb,
-                      residual=args.residual, logits_in_input=args.logits_in_input,
+                      residual=args.residual, residual_weight=args.residual_weight, logits_in_input=args.logits_in_input,
                       freeze_embedder=args.freeze_embedder, lstm_step="cell", seg=args.seg, unet=unet_cfg,
                       norm_mean=ecfg.norm_mean, norm_std=ecfg.norm_std, off_area_fill=fill,
                       grid_rows=grid.rows, grid_cols=grid.cols, grid_gap=grid.gap)

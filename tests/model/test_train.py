@@ -12,6 +12,7 @@ from PIL import Image
 
 from model import checkpoint
 from model.agents.airloc import AirLocAgent
+from model.agents.base import Observation
 from model.agents.global_agent import GlobalAgent
 from model.agents.play import context_for, play
 from model.env.batched import BatchedEnv, patch_bank
@@ -371,6 +372,36 @@ def test_agent_variants_train_and_play(smooth_dataset, tmp_path, variant):
     gm = smooth_dataset.games("val")[0]
     traj = play(agent, context_for(smooth_dataset, gm), gm)
     assert traj.outcome in ("success", "out_of_moves")
+
+
+def test_a_learnt_residual_weight_trains_saves_and_plays(smooth_dataset, tmp_path):
+    """--residual-weight learnt: move logits = head + w * l, with w learnt from 1 by the policy's
+    optimiser; the checkpoint keeps w, and the player (its traced fast step too) uses it."""
+    emb = _untrained_embedder(smooth_dataset, tmp_path / "emb.pt")
+    best = reinforce.train(_agent_args(smooth_dataset, emb, tmp_path, "w", iters=6, val_every=3,
+                                       residual_weight="learnt", lr=1e-2), progress=False)
+    ck = checkpoint.load(best)
+    assert ck["config"].residual_weight == "learnt"
+    w = ck["state_dict"]["residual_w"]
+    assert w.shape == () and float(w) != 1.0
+    pol = AirLocPolicy(ck["config"])
+    pol.load_state_dict(ck["state_dict"])
+    x = torch.rand(2, 3, 48, 48)
+    with torch.no_grad():
+        logits, _, extra = pol.eval().step(x, x.flip(0), torch.tensor([[1, 1], [0, 4]]))
+    assert torch.allclose(logits, extra["head"] + w * extra["embedder_logits"][:, :8], atol=1e-6)
+    agent = AirLocAgent.from_checkpoint(best)
+    gm = smooth_dataset.games("val")[0]
+    ctx = context_for(smooth_dataset, gm)
+    agent.reset(ctx, np.random.default_rng(0))
+    obs = Observation(ctx.area[:, :48, :48], ctx.area[:, 52:100, 52:100], (0, 0))
+    with torch.no_grad():
+        ref = torch.softmax(pol.step(torch.tensor(obs.patch)[None], torch.tensor(obs.goal)[None],
+                                     torch.tensor([[0, 0]]))[0][0].double(), -1).numpy()
+    assert np.allclose(agent.probs(obs), ref, atol=1e-5)
+    assert play(agent, ctx, gm).outcome in ("success", "out_of_moves")
+    # the default keeps no such weight: the committed checkpoints load as they were
+    assert "residual_w" not in AirLocPolicy(AgentConfig()).state_dict()
 
 
 def test_seg_unet_agent(smooth_dataset, tmp_path):
