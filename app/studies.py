@@ -7,6 +7,7 @@ exist, enough games of each difficulty). Both raise `StudyError` naming the file
 
 from __future__ import annotations
 
+import re
 import tomllib
 from pathlib import Path
 from typing import Annotated, Literal
@@ -14,8 +15,10 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError, field_validator, model_validator
 
 from model.data.dataset import SPLITS
+from model.paths import PROJECT_ROOT
 
 DEFAULT_DATASET = "default"   # the embedded synthetic data, generated on first use
+SCREENSHOTS = PROJECT_ROOT / "static" / "img"
 
 
 class StudyError(ValueError):
@@ -59,6 +62,21 @@ class TextSection(_Section):
     consent_button: str = "I agree, continue"
     decline_button: str = "I do not agree"
     declined: str = "Thank you for your time. You have not joined the study and nothing about you was stored."
+    # The picture of the game screen beside the instructions: a PNG in static/img/ (`airloc study
+    # screenshot --study FILE --out static/img/NAME.png` takes one of this study's game); "" shows
+    # none, better than a picture of another grid than the one the participants will play.
+    screenshot: str = "game-screen.png"
+
+    @field_validator("screenshot")
+    @classmethod
+    def _picture_in_static(cls, v: str) -> str:
+        if not v:
+            return v
+        if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*\.png", v):
+            raise ValueError(f"{v!r} is not the name of a .png file in static/img/ (letters, digits, . _ -)")
+        if not (SCREENSHOTS / v).is_file():
+            raise ValueError(f"no picture static/img/{v}; take one with `airloc study screenshot --out static/img/{v}`")
+        return v
 
 
 class CompletionSection(_Section):

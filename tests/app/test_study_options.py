@@ -123,6 +123,8 @@ BASE = 'id = "x"\ntitle = "X"\n[text]\nconsent = "c"\ninstructions = "i"\n'
     ("[[comprehension.questions]]\nquestion = \"q\"\nchoices = [\"a\"]\nanswer = \"a\"\n",
      "comprehension.questions.0.choices"),
     ("[games]\nstore_practice = \"no\"\n", "games.store_practice"),
+    ("screenshot = \"../../app/main.py\"\n", "text.screenshot: Value error, '../../app/main.py' is not the name of a .png"),
+    ("screenshot = \"nothere.png\"\n", "no picture static/img/nothere.png; take one with `airloc study screenshot"),
 ])
 def test_bad_options_say_what_is_wrong(extra, says):
     with pytest.raises(StudyError) as e:
@@ -134,6 +136,15 @@ def test_every_option_is_off_by_default():
     d = parse_study(BASE)
     assert not d.completion.auto_redirect and not d.device.has_rules and d.device.record
     assert not d.questionnaire.enabled and not d.comprehension.enabled and d.games.store_practice
+
+
+def test_the_instructions_picture_is_the_studys_or_none(dataset, tmp_path):
+    """The default picture shows a 5x5 game; a study on another grid shows its own or none."""
+    page = joined(make_app(tmp_path / "a", dataset)[0]).get("/s/t/instructions").text
+    assert '<img src="/static/img/game-screen.png?v=' in page and 'class="instructions"' in page
+    page = joined(make_app(tmp_path / "b", dataset, extra='screenshot = ""\n')[0]).get("/s/t/instructions").text
+    assert "<figure" not in page and "game-screen" not in page and 'class="instructions no-picture"' in page
+    assert "Find the goal" in page
 
 
 def test_study_check_lists_the_options(dataset, tmp_path, capsys):

@@ -137,6 +137,7 @@ def _check_study(study, ds, n: int, T: int) -> None:
     assert (ds.grid.rows, ds.grid.cols) == (n, n) and d.games.max_moves == T
     assert f"a {n} x {n} grid of squares" in d.text.instructions
     assert f"at most {T} moves" in d.text.instructions
+    assert n == 5 or d.text.screenshot != "game-screen.png"   # (that picture shows a 5x5 game)
     assert sum(d.games.per_difficulty.values()) == 12 and max(d.games.per_difficulty) == ds.grid.max_distance
     game = ds.games("test", T)[0]
     for a in study.agents:
