@@ -456,6 +456,8 @@ def train(args: ReinforceArgs, resume: bool = False, overwrite: bool = False, pr
                 n = max(stats.pop("n"), 1)
                 averages = {f"train_{k}": round(s / n, 4) for k, s in stats.items()}
                 stats = {k: 0.0 for k in stats} | {"n": 0}
+                if hasattr(policy, "residual_w"):    # --residual-weight learnt: how far it trusts l
+                    averages["residual_w"] = round(policy.residual_w.item(), 4)
                 # best.pt by success over the val games under val_flips flip codes (less noisy)
                 book.validated(averages, v, score=v.get("val_success_flips", v["val_success"]))
                 book.bar.set_postfix(train=f"{averages['train_success']:.2f}", val=f"{v['val_success']:.3f}")

@@ -384,6 +384,8 @@ def test_a_learnt_residual_weight_trains_saves_and_plays(smooth_dataset, tmp_pat
     assert ck["config"].residual_weight == "learnt"
     w = ck["state_dict"]["residual_w"]
     assert w.shape == () and float(w) != 1.0
+    logged = [json.loads(x) for x in (tmp_path / "w" / "log.jsonl").read_text().splitlines()][1:]
+    assert logged and logged[-1]["residual_w"] == round(float(checkpoint.load(tmp_path / "w" / "final.pt")["state_dict"]["residual_w"]), 4)
     pol = AirLocPolicy(ck["config"])
     pol.load_state_dict(ck["state_dict"])
     x = torch.rand(2, 3, 48, 48)
