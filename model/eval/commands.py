@@ -120,6 +120,21 @@ def cmd_paths(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_recovery(a: argparse.Namespace) -> int:
+    from model.eval.inspect import load_eval_games, recovery
+
+    _, by_agent = load_eval_games(Path(a.eval_dir), a.T, a.agents, a.dataset)
+    rows = recovery(by_agent, a.difficulty)
+    pct = lambda x: "–" if x is None else f"{x:.1f}"  # noqa: E731
+    print("| Agent | d | Games | Good first move % | Success % | Success after a good first move % "
+          "| Success after another first move % |")
+    print("|:---|---:|---:|---:|---:|---:|---:|")
+    for r in sorted(rows, key=lambda r: r.difficulty):
+        print(f"| {r.agent} | {r.difficulty} | {r.games} | {r.good_first_pct:.1f} | {r.success_pct:.1f} "
+              f"| {pct(r.after_good_pct)} | {pct(r.after_other_pct)} |")
+    return 0
+
+
 def cmd_first_step(a: argparse.Namespace) -> int:
     from model.agents.registry import build
     from model.data.dataset import PreparedDataset
@@ -228,6 +243,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--dataset", help="the dataset, if it moved since the evaluation")
     q.add_argument("--out", help="PNG path (default <eval_dir>/paths-T<T>.png)")
     q.set_defaults(func=cmd_paths)
+
+    q = isub.add_parser("recovery", help="per difficulty: how often the first move is good, and the success "
+                                         "after a good and after another first move (a Markdown table)")
+    q.add_argument("eval_dir", help="output folder of `airloc eval` (for --protocol dense, its dense/ folder)")
+    q.add_argument("--T", type=int, default=10)
+    q.add_argument("--agents", nargs="+", metavar="NAME", help="agent names (default: all); games all of them played")
+    q.add_argument("--difficulty", type=int, nargs="+", help="only games at these Chebyshev distances")
+    q.add_argument("--dataset", help="the dataset, if it moved since the evaluation")
+    q.set_defaults(func=cmd_recovery)
 
     q = isub.add_parser("first-step", help="first-move probabilities from a fixed start versus the goal's position")
     q.add_argument("dataset", help="prepared dataset (name or path)")

@@ -77,6 +77,66 @@ def pick_games(by_agent: dict[str, dict[str, Trajectory]], n: int, difficulties:
     return sorted(picked, key=lambda k: (any_games[k].game.difficulty, k))
 
 
+# -- after the first move ---------------------------------------------------------------------
+
+@dataclass
+class Recovery:
+    """One agent's games at one difficulty, split by their first move: a good first move lowers
+    the Chebyshev distance to the goal (at d = 1 it reaches the goal)."""
+
+    agent: str
+    difficulty: int
+    games: int
+    good_first: int            # games whose first move was good
+    wins_after_good: int
+    wins_after_other: int
+
+    @property
+    def success_pct(self) -> float:
+        return 100 * (self.wins_after_good + self.wins_after_other) / self.games
+
+    @staticmethod
+    def _pct(k: int, n: int) -> float | None:
+        return 100 * k / n if n else None
+
+    @property
+    def good_first_pct(self) -> float:
+        return 100 * self.good_first / self.games
+
+    @property
+    def after_good_pct(self) -> float | None:
+        return self._pct(self.wins_after_good, self.good_first)
+
+    @property
+    def after_other_pct(self) -> float | None:
+        return self._pct(self.wins_after_other, self.games - self.good_first)
+
+
+def recovery(by_agent: dict[str, dict[str, Trajectory]], difficulties: list[int] | None = None) -> list[Recovery]:
+    """Per agent and difficulty, on the games every agent played (paired): how often the first
+    move is good, and the success after a good and after another first move. Where one agent
+    leads another, this says whether it is the first look or the search after it."""
+    common = set.intersection(*(set(g) for g in by_agent.values()))
+    out = []
+    for name, games in by_agent.items():
+        rows: dict[int, list[int]] = {}
+        for k in common:
+            t = games[k]
+            d = t.game.difficulty
+            if (difficulties and d not in difficulties) or not t.steps:
+                continue
+            good = chebyshev(tuple(t.steps[0].to_cell), tuple(t.game.goal)) < d
+            r = rows.setdefault(d, [0, 0, 0, 0])
+            r[0] += 1
+            r[1] += good
+            r[2] += good and t.success
+            r[3] += (not good) and t.success
+        out += [Recovery(name, d, *rows[d]) for d in sorted(rows)]
+    if not out:
+        raise ValueError("no game matches (check --difficulty)")
+    return out
+
+
 # -- first-move probabilities -----------------------------------------------------------------
 
 @dataclass

@@ -144,7 +144,7 @@ def test_eval_list_shows_the_agents_on_offer(capsys, monkeypatch, ckpts, tmp_pat
     assert "privileged-random" in out and "privileged-local:" in out and "airloc:" in out
 
 
-def test_inspect_draws_paths_first_steps_and_difficulty(tiny_dataset, ckpts, tmp_path):
+def test_inspect_draws_paths_first_steps_and_difficulty(tiny_dataset, ckpts, tmp_path, capsys):
     emb, ag = ckpts
     out = tmp_path / "ev"
     assert run_eval(tiny_dataset, out, "privileged-random", f"airloc:{ag}", f"local:{emb}", extra=["--seeds", "2"]) == 0
@@ -162,6 +162,38 @@ def test_inspect_draws_paths_first_steps_and_difficulty(tiny_dataset, ckpts, tmp
     for g in fs["goals"]:
         p = g["mean_probs"]
         assert sum(p) == pytest.approx(1) and p[0] == p[1] == p[5] == p[6] == p[7] == 0
+    capsys.readouterr()
+    assert main(["inspect", "recovery", str(out), "--agents", "airloc", "local", "--difficulty", "1"]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].startswith("| Agent | d | Games | Good first move %") and len(table) == 4
+    n1 = sum(g.difficulty == 1 for g in tiny_dataset.games("test", 10))
+    assert [r.split(" | ")[0:3] for r in table[2:]] == [["| airloc", "1", str(n1)], ["| local", "1", str(n1)]]
     assert main(["inspect", "paths", str(out), "--agents", "nobody"]) == 2
     assert main(["inspect", "first-step", str(tiny_dataset.path), "--agent", "privileged-random", "--start", "9", "9",
                  "--quiet"]) == 2
+
+
+def test_recovery_splits_games_by_their_first_move():
+    """By hand: at d = 1 a first move onto the goal, and a miss that still wins; at d = 2 a move
+    closer that fails and a move away that wins. A game only one agent played is left out."""
+    from model.eval.inspect import recovery
+    from model.records import GameSpec, Step, Trajectory
+
+    def traj(start, goal, cells, outcome, area="a"):
+        g = GameSpec("h" * 64, area, start, goal)
+        steps = [Step(t, a, 0, b) for t, (a, b) in enumerate(zip([start] + cells[:-1], cells))]
+        return Trajectory("x", "agent", g, steps, outcome)
+
+    games = [traj((2, 2), (2, 3), [(2, 3)], "success"),
+             traj((2, 2), (1, 2), [(2, 1), (1, 1), (1, 2)], "success", "b"),
+             traj((0, 0), (2, 2), [(1, 1)] * 10, "out_of_moves"),
+             traj((0, 0), (0, 2), [(1, 0), (0, 1), (0, 2)], "success", "c")]
+    mine = {t.game.key: t for t in games}
+    other = {t.game.key: t for t in games[:3]}       # did not play the last game
+    rows = {(r.agent, r.difficulty): r for r in recovery({"mine": mine, "other": other})}
+    d1, d2 = rows["mine", 1], rows["mine", 2]
+    assert (d1.games, d1.good_first, d1.success_pct, d1.after_good_pct, d1.after_other_pct) == (2, 1, 100, 100, 100)
+    assert (d2.games, d2.good_first, d2.success_pct, d2.after_good_pct, d2.after_other_pct) == (1, 1, 0, 0, None)
+    assert recovery({"mine": mine}, [2])[0].after_other_pct == 100   # alone, the last game counts
+    with pytest.raises(ValueError, match="no game matches"):
+        recovery({"mine": mine}, [4])
