@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.agents.base import Agent, GameContext, Observation
+from model.agents.base import Agent, Observation
 from model.rules import Cell, Grid
 from model.nets.embedder import EmbedderModelConfig, PairEmbedder, load_pair_network, relative_offsets
 

@@ -3,8 +3,9 @@
 Per move: the embedder sees (current patch, goal patch) and gives a hidden vector e and 8
 direction logits l; x = e + PE(position); the recurrent core reads x (and l, when
 `logits_in_input`); the head's 8 outputs (+ l's 8 direction logits, when `residual`, times a
-learnt weight with `residual_weight = "learnt"`) are the move logits. An embedder with the "not a neighbour" class (EmbedderConfig.far) gives 9 logits:
-the core reads all 9, the residual adds the 8 directions.
+learnt weight with `residual_weight = "learnt"`) are the move logits. An embedder with the "not a
+neighbour" class (EmbedderConfig.far) gives 9 logits: the core reads all 9, the residual adds the
+8 directions.
 Every option of the thesis's ablations is a switch in `AgentConfig`.
 """
 
