@@ -6,7 +6,9 @@ migrations app/schema.py.
 from __future__ import annotations
 
 import logging
+import sqlite3
 import threading
+import time
 from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
@@ -82,10 +84,10 @@ def make_engine(url: str, mode: str = WRITE, pool_size: int = 8, busy_timeout_s:
         # Let SQLAlchemy, not the sqlite3 module, say when a transaction begins (see below).
         dbapi_conn.isolation_level = None
         cur = dbapi_conn.cursor()
-        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute(f"PRAGMA busy_timeout={int(busy_timeout_s * 1000)}")
+        _wal(cur, busy_timeout_s)
         cur.execute(f"PRAGMA synchronous={synchronous}")   # see Settings.sqlite_synchronous
         cur.execute("PRAGMA foreign_keys=ON")
-        cur.execute(f"PRAGMA busy_timeout={int(busy_timeout_s * 1000)}")
         cur.execute(f"PRAGMA wal_autocheckpoint={int(autocheckpoint_pages)}")
         cur.close()
 
@@ -96,6 +98,23 @@ def make_engine(url: str, mode: str = WRITE, pool_size: int = 8, busy_timeout_s:
         conn.exec_driver_sql(begin)
 
     return engine
+
+
+def _wal(cur, wait_s: float) -> None:
+    """WAL mode, the file's own setting once made. Switching a new file to it takes a lock that
+    SQLite's busy handler does not wait for: several processes opening a new database at once
+    got "database is locked" at once. So: nothing to do where the file is in WAL already, and
+    otherwise retry for at most `wait_s` (then the error, as any other busy wait ends)."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            if cur.execute("PRAGMA journal_mode").fetchone()[0].lower() != "wal":
+                cur.execute("PRAGMA journal_mode=WAL")
+            return
+        except sqlite3.OperationalError as e:
+            if "locked" not in str(e) or time.monotonic() > deadline:
+                raise
+            time.sleep(0.01)
 
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:
