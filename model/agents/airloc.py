@@ -13,6 +13,9 @@ frozen TorchScript trace of itself (`FrozenStep`): the same aten operations with
 them, about 30 % less time per move at batch 1. It is checked equal to the eager step, bit for
 bit, when it is built, and the eager step is used wherever it cannot be built or is not equal (or
 with AIRLOC_AGENT_JIT=0).
+
+`gate` (a diagnostic, `airloc inspect gate`; None in play): where the embedder's own softmax over
+the 8 directions reaches it, the move is the embedder's best direction instead of the head's.
 """
 
 from __future__ import annotations
@@ -42,6 +45,8 @@ class AirLocAgent(Agent):
         self.needs_masks = self.cfg.seg == "gt"
         self._codes: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor | None]] = {}
         self.frozen: FrozenStep | None = None
+        self.gate: float | None = None
+        self.gated = 0                # moves the gate took (counted for the diagnostic)
         self.to(device)
 
     @classmethod
@@ -95,8 +100,17 @@ class AirLocAgent(Agent):
         goal_s1 = self._goal_features(obs)
         cur_mask = self._tensor(obs.patch_mask) if self.needs_masks else None
         cell, code = self._position(obs.position)
-        step = self.frozen or self._eager
-        logits, state = step(self._tensor(obs.patch), goal_s1, cell, self.state, cur_mask, code)
+        if self.gate is not None:     # the eager step: it also gives the embedder's logits
+            logits, state, out = self.policy.step_with_goal(self._tensor(obs.patch), goal_s1, cell, self.state,
+                                                            cur_mask, code)
+            own = torch.softmax(out["embedder_logits"][0, :8].double(), -1)
+            if float(own.max()) >= self.gate:
+                self.gated += 1
+                logits = torch.full_like(logits, -torch.inf)
+                logits[0, int(own.argmax())] = 0.0
+        else:
+            step = self.frozen or self._eager
+            logits, state = step(self._tensor(obs.patch), goal_s1, cell, self.state, cur_mask, code)
         self._pending = state
         return torch.softmax(logits[0].double(), -1).cpu().numpy()
 

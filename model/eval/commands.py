@@ -135,6 +135,25 @@ def cmd_recovery(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_gate(a: argparse.Namespace) -> int:
+    from model.agents.registry import build
+    from model.data.dataset import PreparedDataset
+    from model.eval.inspect import gate_sweep
+
+    _threads(a.threads)
+    ds = PreparedDataset.open(resolve_dataset(a.dataset))
+    print("| Agent | Gate | Games | Moves gated % | Success % | " + " | ".join(f"d = {d} %" for d in
+                                                                          range(1, ds.grid.max_distance + 1)) + " |")
+    print("|:---|---:|---:|---:|---:|" + "---:|" * ds.grid.max_distance)
+    for spec in a.agents:
+        agent = build(spec, device="cpu")
+        for r in gate_sweep(agent, ds, a.split, a.thresholds, a.T, a.pairs_per_difficulty, progress=not a.quiet):
+            by_d = " | ".join(f"{100 * w / n:.1f}" for w, n in r.wins_by_difficulty.values())
+            print(f"| {agent.name} | {'off' if r.threshold is None else r.threshold} | {r.games} | {r.gated_pct:.1f} "
+                  f"| {r.success_pct:.1f} | {by_d} |", flush=True)
+    return 0
+
+
 def cmd_first_step(a: argparse.Namespace) -> int:
     from model.agents.registry import build
     from model.data.dataset import PreparedDataset
@@ -252,6 +271,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--difficulty", type=int, nargs="+", help="only games at these Chebyshev distances")
     q.add_argument("--dataset", help="the dataset, if it moved since the evaluation")
     q.set_defaults(func=cmd_recovery)
+
+    q = isub.add_parser("gate", help="AiRLoc agents replayed on the dense games, taking the embedder's best "
+                                     "direction wherever its probability reaches a threshold (a Markdown table)")
+    q.add_argument("dataset", help="prepared dataset (name or path)")
+    q.add_argument("--agents", nargs="+", required=True, metavar="SPEC", help="AiRLoc agent specs (airloc:CKPT)")
+    q.add_argument("--thresholds", type=float, nargs="+", default=[0.5, 0.7, 0.9],
+                   help="embedder probabilities at which the gate takes over (default 0.5 0.7 0.9); 'off' is always played")
+    q.add_argument("--split", default="val", help="whose dense games (default val: a lever is chosen there)")
+    q.add_argument("--T", type=int, default=10)
+    q.add_argument("--pairs-per-difficulty", type=int, default=1, metavar="K",
+                   help="K start/goal pairs per difficulty per area, as `airloc eval --protocol dense` (default 1)")
+    q.add_argument("--threads", type=int, default=1)
+    q.add_argument("--quiet", action="store_true")
+    q.set_defaults(func=cmd_gate)
 
     q = isub.add_parser("first-step", help="first-move probabilities from a fixed start versus the goal's position")
     q.add_argument("dataset", help="prepared dataset (name or path)")

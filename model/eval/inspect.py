@@ -137,6 +137,65 @@ def recovery(by_agent: dict[str, dict[str, Trajectory]], difficulties: list[int]
     return out
 
 
+# -- following the embedder where it is sure --------------------------------------------------
+
+@dataclass
+class GateRow:
+    """An AiRLoc agent's dense games with the embedder gate at one threshold (None: off)."""
+
+    threshold: float | None
+    games: int
+    moves: int
+    gated_moves: int
+    wins_by_difficulty: dict[int, tuple[int, int]]   # d -> (wins, games)
+
+    @property
+    def success_pct(self) -> float:
+        return 100 * sum(w for w, _ in self.wins_by_difficulty.values()) / self.games
+
+    @property
+    def gated_pct(self) -> float:
+        return 100 * self.gated_moves / self.moves if self.moves else 0.0
+
+
+def gate_sweep(agent, dataset: PreparedDataset, split: str, thresholds: list[float], T: int = 10,
+               per_difficulty: int | None = 1, progress: bool = False) -> list[GateRow]:
+    """The dense games of `split` (model/eval/dense.py), played by the AiRLoc `agent` as it is and
+    with its embedder gate at each threshold: wherever the embedder's softmax over the 8 directions
+    reaches the threshold, the move is the embedder's best direction (what Privileged Local does
+    at every move) instead of the policy head's. Says whether the agent would gain by trusting its
+    embedder more where the embedder is sure (docs/training.md, "Levers")."""
+    from model.agents.airloc import AirLocAgent
+    from model.eval.dense import dense_games, symmetric_context
+    from model.eval.evaluate import ARGMAX, game_rng
+
+    if not isinstance(agent, AirLocAgent):
+        raise ValueError(f"{agent.name} is not an AiRLoc agent: only AiRLoc has an embedder gate")
+    bad = [t for t in thresholds if not 0 < t <= 1]
+    if bad:
+        raise ValueError(f"gate thresholds are probabilities in (0, 1], got {', '.join(map(str, bad))}")
+    games = dense_games(dataset, split, T, per_difficulty)
+    if not games:
+        raise ValueError(f"dataset {dataset.name!r} has no games in split {split!r}")
+    rows, cache = [], {}
+    for th in [None, *thresholds]:
+        agent.gate, agent.gated = th, 0
+        try:   # the games `airloc eval --protocol dense` plays, with its random streams
+            trajs = [play(agent, symmetric_context(dataset, g, cache), g, True, game_rng(ARGMAX, i))
+                     for i, g in enumerate(tqdm(games, desc=f"{agent.name} gate {th or 'off'}", leave=False,
+                                                disable=not progress, unit="game"))]
+        finally:
+            agent.gate = None
+        wins: dict[int, list[int]] = {}
+        for t in trajs:
+            w = wins.setdefault(t.game.difficulty, [0, 0])
+            w[0] += t.success
+            w[1] += 1
+        rows.append(GateRow(th, len(trajs), sum(len(t.steps) for t in trajs), agent.gated,
+                            {d: (w[0], w[1]) for d, w in sorted(wins.items())}))
+    return rows
+
+
 # -- first-move probabilities -----------------------------------------------------------------
 
 @dataclass

@@ -197,3 +197,39 @@ def test_recovery_splits_games_by_their_first_move():
     assert recovery({"mine": mine}, [2])[0].after_other_pct == 100   # alone, the last game counts
     with pytest.raises(ValueError, match="no game matches"):
         recovery({"mine": mine}, [4])
+
+
+def test_gate_sweep_follows_the_embedder_where_it_is_sure(tiny_dataset, ckpts, capsys):
+    """Gated at every move (a threshold below any softmax maximum), AiRLoc plays the Local agent
+    of its own embedder move for move; off, it plays the dense games as `airloc eval` does."""
+    from model.agents.local import LocalAgent
+    from model.agents.registry import build
+    from model.eval.dense import dense_games, play_dense
+    from model.eval.inspect import gate_sweep
+
+    emb, ag = ckpts
+    agent = build(f"airloc:{ag}")
+    off, everywhere = gate_sweep(agent, tiny_dataset, "val", [0.01])
+    assert off.threshold is None and off.gated_moves == 0 and everywhere.gated_pct == 100
+    assert agent.gate is None                     # the agent is left as it plays
+    games = dense_games(tiny_dataset, "val", 10, 1)
+    assert off.games == everywhere.games == len(games)
+    local = LocalAgent(agent.policy.patch_emb, norm_mean=agent.cfg.norm_mean, norm_std=agent.cfg.norm_std)
+    wins = lambda trajs, d: sum(t.success for t in trajs if t.game.difficulty == d)  # noqa: E731
+    as_local = play_dense(local, tiny_dataset, games, "argmax")
+    as_eval = play_dense(agent, tiny_dataset, games, "argmax")
+    for d, (w, n) in everywhere.wins_by_difficulty.items():
+        assert w == wins(as_local, d) and off.wins_by_difficulty[d][0] == wins(as_eval, d)
+    assert everywhere.moves == sum(len(t.steps) for t in as_local)
+
+    with pytest.raises(ValueError, match="not an AiRLoc agent"):
+        gate_sweep(build(f"local:{emb}"), tiny_dataset, "val", [0.5])
+    with pytest.raises(ValueError, match=r"probabilities in \(0, 1\]"):
+        gate_sweep(agent, tiny_dataset, "val", [1.5])
+    capsys.readouterr()
+    assert main(["inspect", "gate", str(tiny_dataset.path), "--agents", f"airloc:{ag}=mine", "--thresholds", "0.01",
+                 "--quiet"]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].startswith("| Agent | Gate | Games | Moves gated %") and len(table) == 4
+    assert table[2].startswith(f"| mine | off | {len(games)} | 0.0 |")
+    assert table[3].startswith(f"| mine | 0.01 | {len(games)} | 100.0 |")
