@@ -128,8 +128,12 @@ POINTS: tuple[Point, ...] = (
           "pairs", "utils/training_utils.py and utils/utils.py, get_random_crops: start uniform over the 25 cells, "
                    f"goal uniform over the other 24 (RL_max_start_goal_dist = 8 spans the grid; RL_init_diff = None "
                    "in the run config), i.e. uniform over the 600 ordered pairs",
-          "not measured. Uniform over pairs, difficulties 1..4 are 24 / 32 / 28 / 16 % of the games (144 / 192 / "
-          "168 / 96 of the 600 ordered pairs) against 25 % each"),
+          "validation, the reference schedule on embedder-12k, 5 training seeds each, dense games: pairs 75.2 ± "
+          "2.2 % (`airloc-emb12k-pairs-seed0..4`, not committed) against uniform 77.5 ± 1.1 % (`airloc-emb12k*.pt`), "
+          "-2.3 points (95% CI over source images -4.4 to +0.5, over areas -3.8 to -0.8), all of it at distance 4 "
+          "(70.3 against 78.4 %; 84.8 / 70.0 / 75.5 against 84.3 / 70.4 / 76.7 at 1-3); fixed list 77.1 ± 3.4 "
+          "against 78.1 ± 3.8 (docs/training.md, \"Levers\"). Uniform over pairs, difficulties 1..4 are 24 / 32 / "
+          "28 / 16 % of the games (144 / 192 / 168 / 96 of the 600 ordered pairs) against 25 % each"),
     Point("agent", "off_area_fill",
           UNSTATED, "not stated; the preset keeps black",
           "mean", "the crop pads the normalised area with zeros: an off-area patch is the mean colour, exactly 0 "
