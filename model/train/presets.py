@@ -104,7 +104,12 @@ POINTS: tuple[Point, ...] = (
           False, "the LSTM reads the 256-d embedding (plus position code) only",
           True, "LSTM input [embedding + position ; the embedder's 8 logits], 264 values: rnn.weight_ih_l0 is "
                 "[1024, 264] (WEIGHTS.md section 2)",
-          "not measured"),
+          "validation, the reference schedule on embedder-12k, 5 training seeds each, dense games: the LSTM on "
+          "the embedding only 75.1 ± 3.1 % (`airloc-emb12k-nologits-seed0..4`, not committed) against 77.5 ± 1.1 % "
+          "with the 8 logits in its input (`airloc-emb12k*.pt`), -2.3 points (95% CI over source images -4.6 to "
+          "+0.3, over areas -4.2 to -0.6), lost near the goal (80.8 / 65.8 % at distances 1 / 2 against 84.3 / "
+          "70.4; 74.7 / 79.3 against 76.7 / 78.4 at 3 / 4); fixed list 77.2 ± 3.2 against 78.1 ± 3.8 "
+          "(docs/training.md, \"Levers\")"),
     Point("agent", "residual",
           False, "move probabilities softmax(fc(h)); no residual",
           True, f"{RUN_CONFIG}: EE_residual = True; probabilities softmax(fc(h) + l) (WEIGHTS.md section 2)",
