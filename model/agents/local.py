@@ -3,7 +3,9 @@
 At each state the embedder sees (current patch, goal patch) and its 8-way head says which
 neighbour the goal is; the agent moves that way (argmax, or a sample of the softmax when
 played stochastically). It has no memory and no position. Privileged Local is this agent
-inside `baselines.Privileged`.
+inside `baselines.Privileged`. `symmetric=True` (the kind "symmetric-local"): the embedder's
+logits averaged over the pair's 8 symmetric views (model/nets/views.py), as an AiRLoc agent
+trained with `--symmetric-logits` reads them.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from model.agents.base import Agent, Observation
 from model.rules import N_ACTIONS
 from model.nets.embedder import EmbedderConfig, PairEmbedder
 from model.nets.policy import AgentConfig
+from model.nets.views import mean_over_views, stack_views, view_index
 
 _DEFAULTS = AgentConfig()   # the product's normalisation and fill, unless the checkpoint says otherwise
 
@@ -43,7 +46,8 @@ def embedder_config(cfg) -> EmbedderConfig:
 
 class LocalAgent(Agent):
     def __init__(self, embedder: PairEmbedder, name: str = "local", norm_mean=_DEFAULTS.norm_mean,
-                 norm_std=_DEFAULTS.norm_std, off_area_fill=_DEFAULTS.off_area_fill, meta: dict | None = None):
+                 norm_std=_DEFAULTS.norm_std, off_area_fill=_DEFAULTS.off_area_fill, meta: dict | None = None,
+                 symmetric: bool = False):
         if not embedder.cfg.directions:
             raise ValueError(f"the Local agent needs an 8-way embedder (+ the 'not a neighbour' class), "
                              f"this one has {embedder.cfg.n_out} outputs")
@@ -57,9 +61,10 @@ class LocalAgent(Agent):
         self.std = torch.tensor(norm_std, dtype=torch.float32).view(1, 3, 1, 1)
         self.off_area_fill = tuple(off_area_fill)
         self.needs_masks = embedder.cfg.in_channels == 4
+        self.views = view_index(embedder.cfg.n_out) if symmetric else None
 
     @classmethod
-    def from_checkpoint(cls, path, name: str | None = None) -> "LocalAgent":
+    def from_checkpoint(cls, path, name: str | None = None, symmetric: bool = False) -> "LocalAgent":
         ck = checkpoint.load(path)
         if ck["kind"] != "embedder":
             raise checkpoint.CheckpointError(f"{path}: a {ck['kind']} checkpoint; the Local agent needs an embedder")
@@ -70,7 +75,7 @@ class LocalAgent(Agent):
             state = {k.removeprefix("patch_emb."): v for k, v in state.items() if k.startswith("patch_emb.")}
         net.load_state_dict(state)
         return cls(net, name or "local", _setting("norm_mean", cfg, meta), _setting("norm_std", cfg, meta),
-                   _setting("off_area_fill", cfg, meta), {**meta, "path": str(path)})
+                   _setting("off_area_fill", cfg, meta), {**meta, "path": str(path)}, symmetric)
 
     def _prepare(self, rgb: np.ndarray, mask: np.ndarray | None) -> torch.Tensor:
         x = (torch.from_numpy(np.ascontiguousarray(rgb[:3]))[None] - self.mean) / self.std
@@ -80,7 +85,12 @@ class LocalAgent(Agent):
 
     @torch.inference_mode()
     def logits(self, obs: Observation) -> torch.Tensor:
-        _, logits = self.embedder(self._prepare(obs.patch, obs.patch_mask), self._prepare(obs.goal, obs.goal_mask))
+        cur, goal = self._prepare(obs.patch, obs.patch_mask), self._prepare(obs.goal, obs.goal_mask)
+        if self.views is None:
+            _, logits = self.embedder(cur, goal)
+        else:
+            _, logits = self.embedder(stack_views(cur), stack_views(goal))
+            logits = mean_over_views(logits, self.views)
         return logits[0, :N_ACTIONS]   # the directions (an embedder's 9th class, "not a neighbour", is no move)
 
     def probs(self, obs: Observation) -> np.ndarray:

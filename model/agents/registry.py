@@ -5,6 +5,8 @@ A spec is `KIND[:CHECKPOINT][=NAME]`:
     privileged-random                      uniform over privileged moves (no checkpoint)
     local:EMBEDDER_CKPT                    the embedder's argmax at every step
     privileged-local:EMBEDDER_CKPT
+    symmetric-local:EMBEDDER_CKPT          Local on the logits averaged over the pair's 8 views
+    privileged-symmetric-local:EMBEDDER_CKPT
     airloc:AGENT_CKPT                      AiRLoc or any of its ablations (an "agent" checkpoint)
     privileged-airloc:AGENT_CKPT
     global:GLOBAL_CKPT                     one jump to the predicted goal cell
@@ -74,6 +76,12 @@ def _local(path, name):
     return LocalAgent.from_checkpoint(path, name)
 
 
+def _symmetric_local(path, name):
+    from model.agents.local import LocalAgent
+
+    return LocalAgent.from_checkpoint(path, name, symmetric=True)
+
+
 def _airloc(path, name):
     from model.agents.airloc import AirLocAgent
 
@@ -91,6 +99,8 @@ def _global(path, name):
 register_kind(AgentKind("privileged-random", "uniform over moves that stay inside and avoid revisits",
                         _privileged_random, walks=False))
 register_kind(AgentKind("local", "the pair embedder's argmax at every step", _local, "embedder", ("embedder",)))
+register_kind(AgentKind("symmetric-local", "Local on the embedder's logits averaged over the pair's 8 "
+                        "symmetric views", _symmetric_local, "embedder", ("embedder",)))
 register_kind(AgentKind("airloc", "the AiRLoc policy (or an ablation)", _airloc, "agent", ("airloc", "agent")))
 register_kind(AgentKind("global", "one jump to the cell an 80-way offset classifier predicts", _global, "global",
                         ("global",), walks=False))

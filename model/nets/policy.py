@@ -5,7 +5,8 @@ direction logits l; x = e + PE(position); the recurrent core reads x (and l, whe
 `logits_in_input`); the head's 8 outputs (+ l's 8 direction logits, when `residual`, times a
 learnt weight with `residual_weight = "learnt"`) are the move logits. An embedder with the "not a
 neighbour" class (EmbedderConfig.far) gives 9 logits: the core reads all 9, the residual adds the
-8 directions.
+8 directions. With `symmetric_logits`, l is the mean of the embedder's logits over the 8 symmetric
+views of the pair (model/nets/views.py); e stays the pair's own.
 Every option of the thesis's ablations is a switch in `AgentConfig`.
 """
 
@@ -20,6 +21,7 @@ from torch import nn
 from model.nets.embedder import EmbedderConfig, PairEmbedder
 from model.nets.position import PositionConfig, encode
 from model.nets.unet import UNet, UNetConfig
+from model.nets.views import first_view, mean_over_views, stack_views, view_index
 
 SEG_MODES = ("none", "gt", "unet")
 
@@ -37,6 +39,9 @@ class AgentConfig:
     # policy may learn how far to trust the embedder's direction, e.g. next to the goal)
     residual_weight: str = "fixed"
     logits_in_input: bool = True    # feed the embedder's logits to the recurrent core too
+    # l averaged over the pair's 8 symmetric views (test-time augmentation of the embedder, in
+    # training and in play; 8x the embedder's work per move; model/nets/views.py)
+    symmetric_logits: bool = False
     # How one move runs the LSTM (AirLocPolicy.core): "fused" = nn.LSTM (the reference,
     # bit-identical to the original release); "cell" = the gates written out, ~4x faster for one
     # game on a CPU and what the product's REINFORCE trains with. Same weights either way;
@@ -84,6 +89,8 @@ class AirLocPolicy(nn.Module):
         self.seg_net = UNet(cfg.unet or UNetConfig()) if cfg.seg == "unet" else None
         self.register_buffer("mean", torch.tensor(cfg.norm_mean, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(cfg.norm_std, dtype=torch.float32).view(1, 3, 1, 1), persistent=False)
+        if cfg.symmetric_logits:
+            self.register_buffer("view_index", view_index(cfg.embedder.n_out), persistent=False)
 
     # -- input ---------------------------------------------------------------------------------
     def prepare(self, rgb: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -97,21 +104,34 @@ class AirLocPolicy(nn.Module):
             x = torch.zeros_like(x)
         return torch.cat([x, mask], 1) if self.cfg.seg != "none" else x
 
+    def _views(self, x: torch.Tensor, views: bool | None = None) -> torch.Tensor:
+        """The embedder's input for each pair: its 8 views with `symmetric_logits` (or `views`), else itself."""
+        return stack_views(x) if (self.cfg.symmetric_logits if views is None else views) else x
+
+    def _reduce(self, e: torch.Tensor, l: torch.Tensor, views: bool | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(e, l) of the pairs from the embedder's outputs on `_views` of them."""
+        if not (self.cfg.symmetric_logits if views is None else views):
+            return e, l
+        return first_view(e), mean_over_views(l, self.view_index)
+
     def embed(self, cur, goal, cur_mask=None, goal_mask=None):
         """(e [B, latent], l [B, n_out]): the pair embedding of current and goal patches (the
         reference; `embed_goal` and `embed_current` compute the same in two parts)."""
-        return self.patch_emb(self.prepare(cur, cur_mask), self.prepare(goal, goal_mask))
+        return self._reduce(*self.patch_emb(self._views(self.prepare(cur, cur_mask)),
+                                            self._views(self.prepare(goal, goal_mask))))
 
-    def embed_goal(self, goal, goal_mask=None) -> torch.Tensor:
+    def embed_goal(self, goal, goal_mask=None, views: bool | None = None) -> torch.Tensor:
         """The goal patches' features: everything of the embedding that depends on the goal alone
         (the goal branch's first stage; early fusion: the branches meet only after it). Constant
         over a game, so computed once per game (the players in model/agents/airloc.py, the
-        training embeddings in model/train/cache.py); `embed_current` takes them."""
-        return self.patch_emb.goal_double_conv1(self.prepare(goal, goal_mask))
+        training embeddings in model/train/cache.py); `embed_current` takes them. With
+        `symmetric_logits`: of the goals' 8 views, view-major ([8B, ...]). `views=False`: of the
+        goals alone whatever the config (the embedding cache averages the views itself)."""
+        return self.patch_emb.goal_double_conv1(self._views(self.prepare(goal, goal_mask), views))
 
 
     def embed_current(self, cur, goal_feats: torch.Tensor, cur_mask=None,
-                      pairs: tuple[torch.Tensor, torch.Tensor] | None = None):
+                      pairs: tuple[torch.Tensor, torch.Tensor] | None = None, views: bool | None = None):
         """(e, l) of current patches against goals given by their `embed_goal` features, row b
         against row b: the operations of `embed`, so the same values.
 
@@ -120,12 +140,16 @@ class AirLocPolicy(nn.Module):
         channels_last memory format (2-3x faster convolutions on a CPU for the many pairs of the
         embedding cache, model/train/cache.py)."""
         emb = self.patch_emb
-        s1 = emb.start_double_conv1(self.prepare(cur, cur_mask))
+        s1 = emb.start_double_conv1(self._views(self.prepare(cur, cur_mask), views))
         if pairs is None:
-            return emb.fuse(s1, goal_feats)
+            return self._reduce(*emb.fuse(s1, goal_feats), views)
         i, j = pairs
+        if self.cfg.symmetric_logits if views is None else views:     # pair k of view v: rows i[k], j[k] of view v
+            nc, ng = len(cur), len(goal_feats) // len(self.view_index)
+            i = torch.cat([i + v * nc for v in range(len(self.view_index))])
+            j = torch.cat([j + v * ng for v in range(len(self.view_index))])
         cl = torch.channels_last
-        return emb.fuse(s1[i].contiguous(memory_format=cl), goal_feats[j].contiguous(memory_format=cl))
+        return self._reduce(*emb.fuse(s1[i].contiguous(memory_format=cl), goal_feats[j].contiguous(memory_format=cl)), views)
 
     def embedding_state(self) -> dict[str, torch.Tensor]:
         """The weights the embedding depends on (the pair embedder's, and the U-Net's with
@@ -193,11 +217,11 @@ class AirLocPolicy(nn.Module):
         2x2 max-pool computed without max_pool2d's index search: at batch 1 on a CPU every call and
         operator costs microseconds of its own (docs/training.md, "Inference")."""
         emb = self.patch_emb
-        s1 = _units(emb.start_double_conv1, self.prepare(cur, cur_mask))
+        s1 = _units(emb.start_double_conv1, self._views(self.prepare(cur, cur_mask)))
         s2 = _units(emb.start_double_conv2, torch.cat([s1, goal_s1], 1))
         g2 = _units(emb.goal_double_conv2, torch.cat([goal_s1, s1], 1))
         e = torch.relu(F.linear(torch.cat([s2, g2], 1).flatten(1), emb.fc_int.weight, emb.fc_int.bias))
-        l = F.linear(e, emb.fc_out.weight, emb.fc_out.bias)
+        e, l = self._reduce(e, F.linear(e, emb.fc_out.weight, emb.fc_out.bias))
         logits, head, state = self.core(e, l, position, state, position_code)
         return logits, state, {"embedder_logits": l, "head": head}
 

@@ -11,6 +11,12 @@ The cache uses the policy and the environment through those public methods only.
 For 153 areas x 4 flips x 26 x 25 pairs that is ~400k pairs (~420 MB in float32), built in
 about a minute on two cores; REINFORCE then runs only the LSTM and the head.
 
+With `symmetric_logits` (model/nets/views.py) each pair's logits are the mean over its 8 views.
+The 8 views of a flipped pair are the 8 views of the pair itself, so the mean is computed once
+per area, in the area's frame, from the embedder's plain logits under all 8 symmetry codes, and
+read into each flip's frame: 8 passes per area instead of 4 x 8 (the values equal the live
+average to float rounding, not bit for bit: the sum runs in another order).
+
 The cache is computed on the policy's device, kept in the file on the CPU, and moved to the
 device it is used on. Runs started together (airloc train agent --seeds) that share an embedder
 build it once: the first takes a lock on the file's name, the others wait and read it.
@@ -32,6 +38,7 @@ from model.io import atomic_write_bytes
 from model.env import symmetry
 from model.env.batched import BatchedEnv
 from model.nets.policy import AirLocPolicy
+from model.nets.views import view_index
 
 
 def flip_patches(p: torch.Tensor, flip: int) -> torch.Tensor:
@@ -68,16 +75,28 @@ def build_cache(policy: AirLocPolicy, bank: torch.Tensor, mask_bank: torch.Tenso
     n = n1 - 1
     cur_i = torch.arange(n1, device=dev).repeat_interleave(n)   # pair k = (cur_i[k], goal_i[k]), row-major in (cur, goal)
     goal_i = torch.arange(n, device=dev).repeat(n1)
+    n_out = policy.cfg.embedder.n_out
     hidden = torch.empty(N, flips, n1, n, policy.cfg.embedder.latent)
-    logits = torch.empty(N, flips, n1, n, policy.cfg.embedder.n_out)
+    logits = torch.empty(N, flips, n1, n, n_out)
+    symmetric = policy.cfg.symmetric_logits
+    codes = range(symmetry.N_SYMMETRIES) if symmetric else range(flips)
+    to_view = view_index(n_out).to(dev)           # [8, n_out]: class k of a pair among view u's logits
     for a in tqdm(range(N), desc="cache embeddings", disable=not progress, unit="area"):
-        for f in range(flips):
-            raw = flip_patches(bank[a].to(dev), f)
-            m = flip_patches(mask_bank[a].to(dev), f) if mask_bank is not None else None
-            goal = policy.embed_goal(raw[:n], m[:n] if m is not None else None)   # the goal is a grid cell
-            h, lg = policy.embed_current(raw, goal, m, pairs=(cur_i, goal_i))
-            hidden[a, f].copy_(h.view(n1, n, -1))
-            logits[a, f].copy_(lg.view(n1, n, -1))
+        mean = 0.0
+        for u in codes:
+            raw = flip_patches(bank[a].to(dev), u)
+            m = flip_patches(mask_bank[a].to(dev), u) if mask_bank is not None else None
+            goal = policy.embed_goal(raw[:n], m[:n] if m is not None else None, views=False)   # the goal is a grid cell
+            h, lg = policy.embed_current(raw, goal, m, pairs=(cur_i, goal_i), views=False)
+            if u < flips:
+                hidden[a, u].copy_(h.view(n1, n, -1))
+                logits[a, u].copy_(lg.view(n1, n, -1))
+            if symmetric:     # view u's logits in the area's frame
+                mean = mean + lg[:, to_view[u]]
+        if symmetric:
+            mean = (mean / len(codes)).view(n1, n, n_out)
+            for f in range(flips):      # view f's class k is the area's class action_to_area(k, f)
+                logits[a, f].copy_(mean[..., to_view[symmetry.inverse(f)]])
     policy.train(was_training)
     return EmbeddingCache(hidden, logits)
 
@@ -88,6 +107,8 @@ def cache_key(policy: AirLocPolicy, bank: torch.Tensor, mask_bank: torch.Tensor 
     h = hashlib.sha256()
     c = policy.cfg
     h.update(repr((c.norm_mean, c.norm_std, c.seg, c.use_rgb, c.embedder, c.unet, flips)).encode())
+    if c.symmetric_logits:      # (only then, so that the caches built before the option keep their names)
+        h.update(b"symmetric_logits")
     dev = next(policy.parameters()).device
     if dev.type != "cpu":   # other kernels round otherwise: a GPU-built cache is not a CPU run's
         h.update(dev.type.encode())

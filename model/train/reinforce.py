@@ -116,6 +116,9 @@ class ReinforceArgs:
     """--no-rgb: RGB input replaced by zeros (with --seg)"""
     logits_in_input: bool = field(default=True, metadata={"flag": "--no-logits-input"})
     """--no-logits-input: do not feed the embedder's logits to the core"""
+    symmetric_logits: bool = False
+    """average the embedder's logits over the 8 symmetric views of each pair (test-time
+    augmentation, in training and play; model/nets/views.py)"""
     seg: Literal["none", "gt", "unet"] = "none"
     """segmentation channel: none, ground truth, or predicted by --unet"""
     off_area_fill: Literal["black", "mean"] = "black"
@@ -306,6 +309,7 @@ def agent_config(args: ReinforceArgs, grid: Grid):
                                               table_rows=args.position_table or None),
                       use_lstm=args.use_lstm, use_position=args.use_position, use_rgb=args.use_rgb,
                       residual=args.residual, residual_weight=args.residual_weight, logits_in_input=args.logits_in_input,
+                      symmetric_logits=args.symmetric_logits,
                       freeze_embedder=args.freeze_embedder, lstm_step="cell", seg=args.seg, unet=unet_cfg,
                       norm_mean=ecfg.norm_mean, norm_std=ecfg.norm_std, off_area_fill=fill,
                       grid_rows=grid.rows, grid_cols=grid.cols, grid_gap=grid.gap)

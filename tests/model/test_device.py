@@ -177,10 +177,12 @@ def _configs():
     yield AgentConfig(lstm_step="fused", position=PositionConfig(index="pixel_over_patch", table_rows=29))
     yield AgentConfig(lstm_step="cell", seg="gt", embedder=EmbedderConfig(in_channels=4))
     yield AgentConfig(lstm_step="cell", seg="unet", embedder=EmbedderConfig(in_channels=4), use_rgb=False)
+    yield AgentConfig(lstm_step="cell", symmetric_logits=True)
+    yield AgentConfig(lstm_step="cell", seg="gt", embedder=EmbedderConfig(in_channels=4), symmetric_logits=True)
 
 
 @pytest.mark.parametrize("cfg", list(_configs()), ids=lambda c: f"{c.lstm_step}-seg{c.seg}-pos{c.use_position}"
-                         f"-lstm{c.use_lstm}-{c.position.index}")
+                         f"-lstm{c.use_lstm}-{c.position.index}" + ("-symmetric" if c.symmetric_logits else ""))
 def test_agent_moves_equal_the_full_policy_step_bit_for_bit(cfg):
     """AirLocAgent computes the goal's features once per game and runs the layers as functions:
     the probabilities are those of AirLocPolicy.step on the pair, exactly."""

@@ -3,6 +3,7 @@ embeddings, checkpoint round-trips, resume == uninterrupted, and short runs that
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -141,15 +142,16 @@ def test_channel_stats():
 
 
 # -- cache -----------------------------------------------------------------------------------------
-@pytest.mark.parametrize("seg", ["none", "gt"])
-def test_cached_embeddings_equal_live_embeddings(smooth_dataset, seg):
+@pytest.mark.parametrize("seg,symmetric", [("none", False), ("gt", False), ("none", True), ("gt", True)])
+def test_cached_embeddings_equal_live_embeddings(smooth_dataset, seg, symmetric):
     from model.nets.embedder import EmbedderConfig
 
     torch.manual_seed(0)
     data = load_split(smooth_dataset, "train", with_masks=True)
     g = data.grid
     cfg = AgentConfig(embedder=EmbedderConfig(in_channels=4 if seg == "gt" else 3), seg=seg,
-                      norm_mean=(0.4, 0.5, 0.6), norm_std=(0.2, 0.3, 0.25), off_area_fill=(0.1, 0.2, 0.3))
+                      norm_mean=(0.4, 0.5, 0.6), norm_std=(0.2, 0.3, 0.25), off_area_fill=(0.1, 0.2, 0.3),
+                      symmetric_logits=symmetric)
     pol = AirLocPolicy(cfg).eval()
     bank = patch_bank(data.areas[:2], g, cfg.off_area_fill)
     mbank = patch_bank(data.masks[:2], g, (0.0,)) if seg == "gt" else None
@@ -183,8 +185,13 @@ def test_cache_file_is_reused_and_keyed(smooth_dataset, tmp_path):
     assert torch.equal(a.hidden, b.hidden)
     with torch.no_grad():
         pol.patch_emb.fc_int.bias.add_(1.0)    # other weights: another cache
-    cached_embeddings(pol, bank, None, 1, tmp_path, progress=False)
+    d = cached_embeddings(pol, bank, None, 1, tmp_path, progress=False)
     assert len(list(tmp_path.glob("embeddings-*.pt"))) == 2
+    sym = AirLocPolicy(dataclasses.replace(pol.cfg, symmetric_logits=True))
+    sym.load_state_dict(pol.state_dict())
+    c = cached_embeddings(sym, bank, None, 1, tmp_path, progress=False)   # other logits: another cache
+    assert len(list(tmp_path.glob("embeddings-*.pt"))) == 3
+    assert torch.allclose(c.hidden, d.hidden, atol=1e-5) and not torch.allclose(c.logits, d.logits, atol=1e-4)
 
 
 # -- training runs -----------------------------------------------------------------------------
@@ -505,3 +512,17 @@ def test_the_value_baseline_learns_the_returns_and_leaves_the_policy_gradient_it
         loss.backward()
         opt.step()
     assert loss.item() < 0.05 * first and h.grad is None
+
+
+def test_symmetric_logits_train_save_and_play(smooth_dataset, tmp_path):
+    """--symmetric-logits: the cache holds the 8-view mean of the logits, the checkpoint records
+    the option, and the player reads the same logits as the policy's own step."""
+    emb = _untrained_embedder(smooth_dataset, tmp_path / "emb.pt")
+    best = reinforce.train(_agent_args(smooth_dataset, emb, tmp_path, "sym", iters=6, val_every=3,
+                                       symmetric_logits=True), progress=False)
+    ck = checkpoint.load(best)
+    assert ck["config"].symmetric_logits and ck["meta"]["train_args"]["symmetric_logits"]
+    agent = AirLocAgent.from_checkpoint(best)
+    gm = smooth_dataset.games("val")[0]
+    traj = play(agent, context_for(smooth_dataset, gm), gm)
+    assert traj.outcome in ("success", "out_of_moves")

@@ -1,0 +1,51 @@
+"""The pair embedder's direction logits averaged over the 8 symmetric views of a pair.
+
+Turning or mirroring both patches of a (current, goal) pair turns the goal's direction with
+them: under symmetry s the pair's class k (move k) shows as class `action_to_view(k, s)`. The
+embedder was trained on flipped pairs, so each of the 8 views is a fair second look; averaging
+its logits over the views, each read back in the original frame, is test-time augmentation. On
+the Dubai validation neighbour pairs it lifts the 8-way accuracy from 0.441 to 0.485
+(embedder-12k) and from 0.467 to 0.506 (embedder-24k) (docs/training.md, "Levers").
+
+Only the logits are averaged: the hidden vector is not equivariant, so the identity view's is
+kept. Classes past the 8 directions (the "not a neighbour" class) do not turn and are averaged
+as they are. A batch of B pairs is run as one batch of 8B, view-major: rows s*B .. s*B + B - 1
+are view s.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from model.env import symmetry
+from model.rules import N_ACTIONS
+
+N_VIEWS = symmetry.N_SYMMETRIES
+
+
+def view_index(n_out: int) -> torch.Tensor:
+    """[8, n_out]: where class k of a pair sits among view s's logits."""
+    table = torch.arange(n_out).repeat(N_VIEWS, 1)
+    for s in range(N_VIEWS):
+        for k in range(min(n_out, N_ACTIONS)):
+            table[s, k] = symmetry.action_to_view(k, s)
+    return table
+
+
+def stack_views(x: torch.Tensor) -> torch.Tensor:
+    """[B, C, P, P] square patches -> [8B, C, P, P], view-major."""
+    return torch.cat([symmetry.transform(x, s) for s in range(N_VIEWS)], 0)
+
+
+def mean_over_views(logits: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """[8B, n_out] view-major logits -> [B, n_out]: each view's logits read back in the
+    original frame (`index` from `view_index`), then their mean."""
+    n = logits.shape[-1]
+    per_view = logits.view(N_VIEWS, -1, n)
+    back = torch.gather(per_view, 2, index.to(logits.device)[:, None, :].expand(-1, per_view.shape[1], -1))
+    return back.mean(0)
+
+
+def first_view(x: torch.Tensor) -> torch.Tensor:
+    """The identity view's rows of a view-major [8B, ...] tensor."""
+    return x[: len(x) // N_VIEWS]
