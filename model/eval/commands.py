@@ -154,6 +154,23 @@ def cmd_gate(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_embedder(a: argparse.Namespace) -> int:
+    from model.data.dataset import PreparedDataset
+    from model.eval.inspect import embedder_accuracy
+
+    _threads(a.threads)
+    ds = PreparedDataset.open(resolve_dataset(a.dataset))
+    print("| Embedder | Split | Pairs | " + " | ".join(f"{v} view{'s' if v > 1 else ''}" for v in a.views) + " |")
+    print("|:---|:---|---:|" + "---:|" * len(a.views))
+    for path in a.embedders:
+        rows = embedder_accuracy(path, ds, a.splits, a.views)
+        for split in a.splits:
+            mine = [r for r in rows if r.split == split]
+            print(f"| {path} | {split} | {mine[0].pairs} | " + " | ".join(f"{r.accuracy:.3f}" for r in mine) + " |",
+                  flush=True)
+    return 0
+
+
 def cmd_first_step(a: argparse.Namespace) -> int:
     from model.agents.registry import build
     from model.data.dataset import PreparedDataset
@@ -285,6 +302,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--threads", type=int, default=1)
     q.add_argument("--quiet", action="store_true")
     q.set_defaults(func=cmd_gate)
+
+    q = isub.add_parser("embedder", help="an embedder's 8-way accuracy on every neighbour pair of a split, "
+                                         "one view or its logits averaged over 4 or 8 symmetric views (a Markdown table)")
+    q.add_argument("dataset", help="prepared dataset (name or path)")
+    q.add_argument("--embedders", nargs="+", required=True, metavar="CKPT", help="embedder checkpoints")
+    q.add_argument("--splits", nargs="+", default=["val"], help="splits (default val)")
+    q.add_argument("--views", type=int, nargs="+", choices=[1, 4, 8], default=[1, 4, 8],
+                   help="views averaged (default 1 4 8: the pair, the flips, every symmetry)")
+    q.add_argument("--threads", type=int, default=1)
+    q.set_defaults(func=cmd_embedder)
 
     q = isub.add_parser("first-step", help="first-move probabilities from a fixed start versus the goal's position")
     q.add_argument("dataset", help="prepared dataset (name or path)")

@@ -1,4 +1,5 @@
-"""What the figures need: saved games picked for drawing, and first-move probabilities.
+"""What the figures need: saved games picked for drawing, and first-move probabilities; and
+the pair embedder's own accuracy on a split's neighbour pairs, one view or averaged over views.
 
 The first-move probabilities are read off the one play loop (`play` with the first move
 forced), so they are exactly what the agent would see and say in a game.
@@ -253,3 +254,48 @@ def first_step_probs(agent: Agent, dataset: PreparedDataset, split: str, start: 
             ctx = GameContext(dataset.areas[ai], grid, start, goal, 10, mask)
             out[i, j] = play(agent, ctx, game, True, rng, forced_actions=[0]).steps[0].probs
     return FirstStepProbs(start, goals, out, agent.name, split)
+
+
+# -- the embedder's accuracy -------------------------------------------------------------------
+
+@dataclass
+class EmbedderAccuracy:
+    split: str
+    views: int          # 1: the pair as it is; 4: averaged over the flips; 8: over all symmetries
+    pairs: int
+    accuracy: float     # 8-way, on every grid-aligned neighbour pair of the split's areas
+
+
+def embedder_accuracy(path, dataset: PreparedDataset, splits: list[str], views: list[int],
+                      batch: int = 1024) -> list[EmbedderAccuracy]:
+    """The 8-way accuracy of an embedder checkpoint on every neighbour pair of each split (no
+    flips), its logits averaged over the first V symmetry codes for each V in `views` (the
+    average `--symmetric-logits` and `symmetric-local` use with V = 8; model/nets/views.py)."""
+    import torch
+
+    from model.nets.embedder import load_pair_network
+    from model.nets.views import mean_over_views, stack_views, view_index
+    from model.train.data import grid_pairs, load_split
+    from model.train.embedder import neighbour_offsets
+
+    net, cfg, _ = load_pair_network(path, "embedder")
+    if not net.cfg.directions:
+        raise ValueError(f"{path}: not an 8-way embedder")
+    bad = [v for v in views if v not in (1, 4, 8)]
+    if bad:
+        raise ValueError(f"views {bad}: choose 1, 4 or 8")
+    out = []
+    for split in splits:
+        cur, goal, label, cm, gm = grid_pairs(load_split(dataset, split, with_masks=cfg.seg == "gt"), neighbour_offsets())
+        for v in views:
+            index = view_index(net.cfg.n_out, v)
+            right = 0
+            with torch.no_grad():
+                for i in range(0, len(label), batch):
+                    s = slice(i, i + batch)
+                    c = cfg.prepare(cur[s], cm[s] if cm is not None else None)
+                    g = cfg.prepare(goal[s], gm[s] if gm is not None else None)
+                    _, logits = net(stack_views(c, v), stack_views(g, v))
+                    right += int((mean_over_views(logits, index)[:, :8].argmax(1) == label[s]).sum())
+            out.append(EmbedderAccuracy(split, v, len(label), right / len(label)))
+    return out

@@ -23,25 +23,26 @@ from model.rules import N_ACTIONS
 N_VIEWS = symmetry.N_SYMMETRIES
 
 
-def view_index(n_out: int) -> torch.Tensor:
-    """[8, n_out]: where class k of a pair sits among view s's logits."""
-    table = torch.arange(n_out).repeat(N_VIEWS, 1)
-    for s in range(N_VIEWS):
+def view_index(n_out: int, n_views: int = N_VIEWS) -> torch.Tensor:
+    """[n_views, n_out]: where class k of a pair sits among view s's logits (views 0..n_views-1;
+    4: the flips alone)."""
+    table = torch.arange(n_out).repeat(n_views, 1)
+    for s in range(n_views):
         for k in range(min(n_out, N_ACTIONS)):
             table[s, k] = symmetry.action_to_view(k, s)
     return table
 
 
-def stack_views(x: torch.Tensor) -> torch.Tensor:
-    """[B, C, P, P] square patches -> [8B, C, P, P], view-major."""
-    return torch.cat([symmetry.transform(x, s) for s in range(N_VIEWS)], 0)
+def stack_views(x: torch.Tensor, n_views: int = N_VIEWS) -> torch.Tensor:
+    """[B, C, P, P] square patches -> [n_views B, C, P, P], view-major."""
+    return torch.cat([symmetry.transform(x, s) for s in range(n_views)], 0)
 
 
 def mean_over_views(logits: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """[8B, n_out] view-major logits -> [B, n_out]: each view's logits read back in the
-    original frame (`index` from `view_index`), then their mean."""
+    """[VB, n_out] view-major logits of V views -> [B, n_out]: each view's logits read back in
+    the original frame (`index` from `view_index`, [V, n_out]), then their mean."""
     n = logits.shape[-1]
-    per_view = logits.view(N_VIEWS, -1, n)
+    per_view = logits.view(len(index), -1, n)
     back = torch.gather(per_view, 2, index.to(logits.device)[:, None, :].expand(-1, per_view.shape[1], -1))
     return back.mean(0)
 

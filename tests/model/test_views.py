@@ -94,3 +94,32 @@ def test_symmetric_local_is_a_kind(tmp_path):
     b = build(f"privileged-symmetric-local:{path}")
     assert isinstance(b, Privileged) and b.name == "privileged-symmetric-local-x"
     assert build(f"local:{path}").views is None
+
+
+def test_inspect_embedder_accuracy_one_view_is_the_training_validation(tiny_dataset, tmp_path, capsys):
+    """`airloc inspect embedder`: with 1 view, the accuracy the embedder's training validates
+    with (model/train/embedder.py: accuracy_on over grid_pairs); 8 views, a table row too."""
+    from app.cli import main
+    from model import checkpoint
+    from model.eval.inspect import embedder_accuracy
+    from model.nets.embedder import EmbedderModelConfig, PairEmbedder, load_pair_network
+    from model.train.data import grid_pairs, load_split
+    from model.train.embedder import accuracy_on, neighbour_offsets
+
+    torch.manual_seed(0)
+    net = PairEmbedder()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    path = checkpoint.save(tmp_path / "embedder.pt", "embedder", EmbedderModelConfig(), net.state_dict())
+    rows = embedder_accuracy(path, tiny_dataset, ["test"], [1, 8])
+    n, cfg, _ = load_pair_network(path)
+    want = accuracy_on(n, cfg, grid_pairs(load_split(tiny_dataset, "test"), neighbour_offsets()))["val_acc"]
+    assert [r.views for r in rows] == [1, 8] and rows[0].accuracy == pytest.approx(want)
+    assert rows[0].pairs == rows[1].pairs > 0 and 0.0 <= rows[1].accuracy <= 1.0
+    assert main(["inspect", "embedder", str(tiny_dataset.path), "--embedders", str(path), "--splits", "test",
+                 "--views", "1", "8"]) == 0
+    out = capsys.readouterr().out
+    assert "| 1 view | 8 views |" in out and f"| test | {rows[0].pairs} | {rows[0].accuracy:.3f} | {rows[1].accuracy:.3f} |" in out
+    with pytest.raises(ValueError, match="views"):
+        embedder_accuracy(path, tiny_dataset, ["test"], [3])
