@@ -1,4 +1,5 @@
-"""`airloc checkpoint ...`: import the authors' released weights, describe a checkpoint."""
+"""`airloc checkpoint ...`: import the authors' released weights, describe a checkpoint, play an
+agent with the symmetric logits it was not trained with."""
 
 from __future__ import annotations
 
@@ -87,6 +88,34 @@ def cmd_info(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_symmetric(a: argparse.Namespace) -> int:
+    """The same agent weights, played with the embedder's logits averaged over the pair's 8 views
+    (AgentConfig.symmetric_logits) though trained without them: a play-time variant."""
+    import dataclasses
+
+    from model import checkpoint
+    from model.agents.registry import NAME_RE, file_sha256
+
+    ck = checkpoint.load(a.path)
+    if ck["kind"] != "agent":
+        raise ValueError(f"{a.path}: a checkpoint of kind {ck['kind']!r}, not an agent; only an agent's "
+                         f"logits can be averaged this way")
+    if ck["config"].symmetric_logits:
+        raise ValueError(f"{a.path}: already plays with symmetric logits")
+    name = a.name or f"{ck['meta'].get('name') or Path(a.path).stem}-symplay"
+    if not NAME_RE.match(name):
+        raise ValueError(f"--name {name!r}: letters, digits and . _ + - only")
+    out = Path(a.out)
+    if out.exists() and not a.overwrite:
+        raise FileExistsError(f"{out} exists (--overwrite replaces it)")
+    meta = {**ck["meta"], "name": name, "agent_name": name,
+            "symmetric_play": {"from": str(a.path), "sha256": file_sha256(Path(a.path)),
+                               "note": "trained without symmetric logits, played with them"}}
+    checkpoint.save(out, "agent", dataclasses.replace(ck["config"], symmetric_logits=True), ck["state_dict"], meta)
+    print(f"{a.path} -> {out}: agent {name!r}, played with symmetric logits (use it as airloc:{out})")
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("checkpoint", help="import the authors' released weights; describe checkpoints")
     csub = p.add_subparsers(dest="checkpoint_cmd", required=True)
@@ -119,3 +148,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     info.add_argument("path")
     info.add_argument("--json", action="store_true", help="the whole config and meta as JSON")
     info.set_defaults(func=cmd_info)
+
+    sym = csub.add_parser("symmetric", help="an agent checkpoint played with the embedder's logits averaged "
+                                            "over the pair's 8 symmetric views (its weights unchanged)")
+    sym.add_argument("path", help="an agent checkpoint trained without --symmetric-logits")
+    sym.add_argument("--out", required=True, help="the new checkpoint")
+    sym.add_argument("--name", help="its agent name (default: the source's name + '-symplay')")
+    sym.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    sym.set_defaults(func=cmd_symmetric)

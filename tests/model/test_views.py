@@ -123,3 +123,27 @@ def test_inspect_embedder_accuracy_one_view_is_the_training_validation(tiny_data
     assert "| 1 view | 8 views |" in out and f"| test | {rows[0].pairs} | {rows[0].accuracy:.3f} | {rows[1].accuracy:.3f} |" in out
     with pytest.raises(ValueError, match="views"):
         embedder_accuracy(path, tiny_dataset, ["test"], [3])
+
+
+def test_checkpoint_symmetric_makes_a_play_time_variant(tmp_path, capsys):
+    from app.cli import main
+    from model import checkpoint
+    from model.agents.registry import build
+    from model.nets.embedder import EmbedderModelConfig, PairEmbedder
+
+    src = checkpoint.save(tmp_path / "airloc-x.pt", "agent", AgentConfig(lstm_step="cell"), _policy(False).state_dict(),
+                          {"name": "airloc-x"})
+    out = tmp_path / "sym.pt"
+    assert main(["checkpoint", "symmetric", str(src), "--out", str(out)]) == 0
+    a, b = checkpoint.load(src), checkpoint.load(out)
+    assert b["config"].symmetric_logits and not a["config"].symmetric_logits
+    assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in a["state_dict"])
+    assert b["meta"]["symmetric_play"]["from"] == str(src) and build(f"airloc:{out}").name == "airloc-x-symplay"
+    emb = checkpoint.save(tmp_path / "embedder.pt", "embedder", EmbedderModelConfig(), PairEmbedder().state_dict())
+    for args, says in [([str(src), "--out", str(out)], "exists (--overwrite replaces it)"),
+                       ([str(out), "--out", str(tmp_path / "again.pt")], "already plays with symmetric logits"),
+                       ([str(emb), "--out", str(tmp_path / "e.pt")], "of kind 'embedder', not an agent")]:
+        capsys.readouterr()
+        assert main(["checkpoint", "symmetric", *args]) != 0
+        assert says in capsys.readouterr().err
+    assert not (tmp_path / "again.pt").exists() and not (tmp_path / "e.pt").exists()
