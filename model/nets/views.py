@@ -5,7 +5,8 @@ them: under symmetry s the pair's class k (move k) shows as class `action_to_vie
 embedder was trained on flipped pairs, so each of the 8 views is a fair second look; averaging
 its logits over the views, each read back in the original frame, is test-time augmentation. On
 the Dubai validation neighbour pairs it lifts the 8-way accuracy from 0.441 to 0.485
-(embedder-12k) and from 0.467 to 0.506 (embedder-24k) (docs/training.md, "Levers").
+(embedder-12k) and from 0.467 to 0.506 (embedder-24k) (`airloc inspect embedder`;
+docs/training.md, "Levers").
 
 Only the logits are averaged: the hidden vector is not equivariant, so the identity view's is
 kept. Classes past the 8 directions (the "not a neighbour" class) do not turn and are averaged
