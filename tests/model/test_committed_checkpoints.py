@@ -150,6 +150,7 @@ def test_dubai_study_opens_on_the_dubai_import(dubai_dataset):
     names = {a.name for a in study.agents}
     assert {f"airloc-emb12k-seed{k}" for k in range(5)} <= names and "privileged-local-12k" in names
     assert {f"airloc-emb24k-symplay-seed{k}" for k in range(5)} <= names
+    assert {f"airloc-emb24k-sym-seed{k}" for k in range(5)} <= names
     _check_study(study, dubai_dataset, 5, 10)
 
 
