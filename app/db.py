@@ -193,6 +193,16 @@ class Database:
             if self._lock is not None:
                 self._lock.release()
 
+    @contextmanager
+    def autocommit(self) -> Iterator[Connection]:
+        """PostgreSQL only: a pooled connection on which each statement is a transaction of its
+        own (for a use case whose writes are one statement that checks what it read itself:
+        app/services/next_move.py, try_move_at_once). SQLite's writes go through `write()`."""
+        if self.is_sqlite:
+            raise RuntimeError("autocommit() is for PostgreSQL; on SQLite every write goes through write()")
+        with self.read_engine.connect() as conn:
+            yield conn
+
     def check_writable(self) -> None:
         """Fail now, at start-up, if the database cannot be written (rather than at the first move)."""
         with self.write() as db:

@@ -135,7 +135,9 @@ def start(database: Database, studies, token: str, cookies, now: datetime) -> di
                 raise ApiError(409, "not_next", "this is not the game to play now; reload the page")
             games.start(db, play, s.grid, now)
             return progress.game_view(db, s, p, play, now)
-    return fast()           # (rendered once committed, outside the write lock)
+    view, memo = fast
+    next_move.RECENT.put(*memo)         # (committed now)
+    return view()           # (rendered once committed, outside the write lock)
 
 
 def move(database: Database, studies, token: str, cookies, step: int, action: int, reaction_ms: float | None,
@@ -144,7 +146,15 @@ def move(database: Database, studies, token: str, cookies, step: int, action: in
     refusal itself is kept: the game ends as timed out and the late move is logged.
 
     The ordinary move (the next step of a running game, in time) is played in SQL Core
-    (app/services/next_move.py); every other case by games.move through the ORM."""
+    (app/services/next_move.py): on PostgreSQL, one that does not end its game in a single
+    statement without a transaction around it (try_move_at_once); every other ordinary move in
+    a write transaction (try_move); every other case by games.move through the ORM."""
+    if not database.is_sqlite:
+        fast = next_move.try_move_at_once(database, studies, token, cookies, step, action, reaction_ms, now)
+        if fast is not None:
+            view, memo = fast
+            next_move.RECENT.put(*memo)             # (committed: the statement was its own transaction)
+            return {**view(), "repeated": False}
     refused: ApiError | None = None
     with database.write() as db:
         fast = next_move.try_move(db, studies, token, cookies, step, action, reaction_ms, now)

@@ -9,10 +9,18 @@ play, the participant's last-seen time, a finish), with the same rules (`GameSta
 same answer (`games.render`).
 
 A play's moves and image tokens change only with its move count (both are appended by the move
-that raises it, under the play's lock), so this process keeps them for the plays it has moved
-lately (`Recent`), keyed by the play's token and move count: the next move of the same game
-reads them from there instead of two more queries, whenever the count read under the lock
-still matches. Another worker's move raises the count, so a stale entry never matches.
+that raises it), so this process keeps them for the plays it has started or moved lately
+(`Recent`), keyed by the play's token and move count: the next move of the same game reads them
+from there instead of two more queries, whenever the count read with the play still matches.
+Another worker's move raises the count, so a stale entry never matches.
+
+On PostgreSQL a move that does not end its game goes further (`try_move_at_once`): the play is
+read without a lock, the move worked out the same way (`plan`), and all its writes are one
+statement, its own transaction, that writes only if the play's move count is still the one read
+(compare and set): two round trips instead of the locked transaction's six or seven. A move of
+the same game made in between (a second tab, another worker) leaves it unwritten, and the
+locked path then answers. A move that ends its game, and may finish the participant, always
+takes the locked transaction (`try_move`).
 
 Only the ordinary case comes here; anything else - no or someone else's cookie, a repeated or
 wrong step, a game not running, a deadline passed, a participant back after a timeout - returns
@@ -38,10 +46,10 @@ import secrets
 import threading
 from collections import OrderedDict, namedtuple
 from datetime import datetime, timedelta
-from functools import partial
-from typing import Any, Callable, Mapping
+from functools import cache, partial
+from typing import Any, Callable, Mapping, NamedTuple
 
-from sqlalchemy import bindparam, insert, select, update
+from sqlalchemy import bindparam, cast, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from app import models as m
@@ -56,12 +64,12 @@ P, G, U, MV, TK = PLAYS.c, GAMES.c, PEOPLE.c, MOVES.c, TOKENS.c
 
 # Built once, with bound parameters: building a statement per call (and its cache key) cost more
 # than running it. Executed on the session's connection, past the ORM's execute machinery.
-_PLAY = (select(P.id, P.token, P.study_id, P.participant_id, P.practice, P.status, P.n_moves, P.time_limit_s,
+_PEEK = (select(P.id, P.token, P.study_id, P.participant_id, P.practice, P.status, P.n_moves, P.time_limit_s,
                 P.started_at, P.deadline_at, G.area_id, G.start_row, G.start_col, G.goal_row, G.goal_col,
                 G.max_moves, U.state, U.cookie_hash, U.last_seen_at)
          .select_from(PLAYS.join(GAMES, G.key == P.game_key).join(PEOPLE, U.id == P.participant_id))
-         .where(P.token == bindparam("token"))
-         .with_for_update(of=PLAYS, key_share=True))   # PostgreSQL: one move of a game at a time
+         .where(P.token == bindparam("token")))
+_PLAY = _PEEK.with_for_update(of=PLAYS, key_share=True)   # PostgreSQL: one move of a game at a time
 # (NO KEY UPDATE: it excludes another move or start of the play, not an insert naming the play)
 _MOVES = (select(MV.step, MV.action, MV.from_row, MV.from_col, MV.to_row, MV.to_col)
           .where(MV.play_id == bindparam("play")).order_by(MV.step))
@@ -94,26 +102,27 @@ StoredMove = namedtuple("StoredMove", "step action from_row from_col to_row to_c
 
 
 class Recent:
-    """The moves and tokens of the plays this process moved lately, as they were after their
-    n-th move (bounded; the least recently used go first). Filled only once a move's
-    transaction has committed, so it never holds a move the database does not."""
+    """The moves, tokens and place in the study (number, of) of the plays this process moved or
+    started lately, as they were after their n-th move (bounded; the least recently used go
+    first). Filled only once a transaction has committed, so it never holds a move the database
+    does not."""
 
     def __init__(self, size: int = 20_000):
         self.size = size
-        self._by_token: OrderedDict[str, tuple[int, tuple, tuple]] = OrderedDict()
+        self._by_token: OrderedDict[str, tuple[int, tuple, tuple, tuple]] = OrderedDict()
         self._lock = threading.Lock()
 
-    def get(self, token: str, n_moves: int) -> tuple[tuple, tuple] | None:
+    def get(self, token: str, n_moves: int) -> tuple[tuple, tuple, tuple] | None:
         with self._lock:
             hit = self._by_token.get(token)
             if hit is None or hit[0] != n_moves:
                 return None
             self._by_token.move_to_end(token)
-            return hit[1], hit[2]
+            return hit[1], hit[2], hit[3]
 
-    def put(self, token: str, n_moves: int, moves: tuple, tokens: tuple) -> None:
+    def put(self, token: str, n_moves: int, moves: tuple, tokens: tuple, place: tuple) -> None:
         with self._lock:
-            self._by_token[token] = (n_moves, moves, tokens)
+            self._by_token[token] = (n_moves, moves, tokens, place)
             self._by_token.move_to_end(token)
             while len(self._by_token) > self.size:
                 self._by_token.popitem(last=False)
@@ -126,14 +135,44 @@ class Recent:
 RECENT = Recent()
 
 
-def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cookies: Mapping[str, str],
-             step: int, action: int, reaction_ms: float | None, now: datetime) -> tuple[View, tuple] | None:
-    """Play the move and return its game view (to render once committed) and what to
-    `RECENT.put` then, or None (nothing written) if it is not the ordinary case."""
+class Planned(NamedTuple):
+    """An ordinary move worked out from its play's row (`_PEEK`'s columns), before any write."""
+    g: Any
+    study: LoadedStudy
+    action: int
+    state: GameState            # after the move
+    before: tuple[int, int]
+    moves: tuple                # the stored moves, with this one
+    tokens: tuple               # the image tokens, with the new one
+    new_token: tuple | None     # (role, row, col, token) to insert, if the cell was not seen before
+    place: tuple | None         # (number, of) from the memo; None: not known without a query
+    time_left: float | None
+
+    def move_row(self, reaction_ms: float | None, now: datetime) -> dict[str, Any]:
+        (fr, fc), (tr, tc) = self.before, self.state.position
+        return {"step": len(self.moves) - 1, "action": self.action, "from_row": fr, "from_col": fc,
+                "to_row": tr, "to_col": tc, "outcome": self.state.outcome, "server_at": now,
+                "reaction_ms": reaction_ms, "time_left_s": self.time_left, "probs": None, "think_ms": None}
+
+    def view(self, status: str, place: tuple, now: datetime) -> View:
+        g, s, state = self.g, self.study, self.state
+        return partial(
+            games.render, s.grid, token=g.token, practice=g.practice, status=status, max_moves=g.max_moves,
+            time_limit_s=g.time_limit_s, state=state, tokens=self.tokens,
+            time_left=None if state.done else self.time_left,
+            time_used=games.clock_used_s(g.started_at, now, g.time_limit_s) if state.done else None,
+            number=place[0], of=place[1], png=lambda cell: s.images.png(g.area_id, cell))
+
+    def memo(self, place: tuple) -> tuple:
+        """What `RECENT.put` takes once the move is committed."""
+        return self.g.token, self.state.moves_made, self.moves, self.tokens, place
+
+
+def plan(conn, study_of: Mapping[str, LoadedStudy], g, cookies: Mapping[str, str], step: int, action: int,
+         now: datetime) -> Planned | None:
+    """The move `step`, `action` of the play row `g`, if it is the ordinary case (else None)."""
     if not 0 <= action < N_ACTIONS:
         return None
-    conn = db.connection()
-    g = conn.execute(_PLAY, {"token": token}).first()
     if g is None or g.study_id not in study_of or g.status != m.STARTED or g.state == m.TIMED_OUT:
         return None
     if g.deadline_at is not None and now >= g.deadline_at:
@@ -143,28 +182,48 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
     s = study_of[g.study_id]
     known = RECENT.get(g.token, g.n_moves)
     if known is not None:
-        moves, tokens = known
+        moves, tokens, place = known
     else:
         moves = tuple(conn.execute(_MOVES, {"play": g.id}))
         tokens = tuple(tuple(t) for t in conn.execute(_TOKENS, {"play": g.id}))
+        place = None
     if step != len(moves):
         return None
-
     state = games.replay(GameState(s.grid, (g.start_row, g.start_col), (g.goal_row, g.goal_col), g.max_moves),
                          moves, g.id)
     before = state.position
     state.step(action)
-
-    time_left = None if g.deadline_at is None else max(0.0, (g.deadline_at - now).total_seconds())
-    conn.execute(_ADD_MOVE, {
-        "play_id": g.id, "step": step, "action": action, "from_row": before[0], "from_col": before[1],
-        "to_row": state.position[0], "to_col": state.position[1], "outcome": state.outcome, "server_at": now,
-        "reaction_ms": reaction_ms, "time_left_s": time_left, "probs": None, "think_ms": None})
+    new_token = None
     if not any(t[0] == games.SEEN and (t[1], t[2]) == state.position for t in tokens):
-        t = (games.SEEN, state.position[0], state.position[1], secrets.token_urlsafe(18))
-        conn.execute(_ADD_TOKEN, {"play_id": g.id, "role": t[0], "row": t[1], "col": t[2], "token": t[3]})
-        tokens = (*tokens, t)
+        new_token = (games.SEEN, state.position[0], state.position[1], secrets.token_urlsafe(18))
+        tokens = (*tokens, new_token)
     moves = (*moves, StoredMove(step, action, *before, *state.position))
+    time_left = None if g.deadline_at is None else max(0.0, (g.deadline_at - now).total_seconds())
+    return Planned(g, s, action, state, before, moves, tokens, new_token, place, time_left)
+
+
+def _place(plays, play_id: int) -> tuple:
+    """(number, of) of a scored play among the participant's scored plays."""
+    scored = pp.scored_of(plays)
+    return [x.id for x in scored].index(play_id) + 1, len(scored)
+
+
+def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cookies: Mapping[str, str],
+             step: int, action: int, reaction_ms: float | None, now: datetime) -> tuple[View, tuple] | None:
+    """Play the move in the caller's write transaction, the play's row locked; return its game
+    view (to render once committed) and what to `RECENT.put` then, or None (nothing written) if
+    it is not the ordinary case."""
+    if not 0 <= action < N_ACTIONS:
+        return None
+    conn = db.connection()
+    p = plan(conn, study_of, conn.execute(_PLAY, {"token": token}).first(), cookies, step, action, now)
+    if p is None:
+        return None
+    g, state = p.g, p.state
+    conn.execute(_ADD_MOVE, {"play_id": g.id, **p.move_row(reaction_ms, now)})
+    if p.new_token is not None:
+        role, row, col, tok = p.new_token
+        conn.execute(_ADD_TOKEN, {"play_id": g.id, "role": role, "row": row, "col": col, "token": tok})
     changes: dict[str, Any] = {"n_moves": state.moves_made}
     if state.done:
         changes.update(status=m.DONE, outcome=state.outcome, ended_at=now,
@@ -173,32 +232,91 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
     if now - g.last_seen_at >= pp.TOUCH_EVERY:           # (presence.touch, for a participant not timed out)
         conn.execute(_SET_PERSON, {"b_person": g.participant_id, "last_seen_at": now})
 
-    number = of = None
-    if not g.practice or (state.done and g.state == m.PLAYING):
+    place = (None, None) if g.practice else p.place
+    if (not g.practice and place is None) or (state.done and g.state == m.PLAYING):
         plays = conn.execute(_PLAYS, {"person": g.participant_id}).all()   # (after the update)
         scored = pp.scored_of(plays)
         if not g.practice:
-            number, of = [x.id for x in scored].index(g.id) + 1, len(scored)
+            place = _place(plays, g.id)
         if state.done and g.state == m.PLAYING and scored and all(x.status == m.DONE for x in scored):
             # (pp.after_play: the last scored game finishes the participant)
             conn.execute(_SET_PERSON, {"b_person": g.participant_id, "state": m.FINISHED, "finished_at": now})
             conn.execute(_ADD_EVENT, {"study_id": g.study_id, "participant_id": g.participant_id, "play_id": None,
                                       "kind": "finished", "at": now, "client_ms": None, "detail": None})
+    return p.view(changes.get("status", g.status), place, now), p.memo(place)
 
-    view = partial(
-        games.render, s.grid, token=g.token, practice=g.practice, status=changes.get("status", g.status),
-        max_moves=g.max_moves, time_limit_s=g.time_limit_s, state=state, tokens=tokens,
-        time_left=None if state.done else time_left,
-        time_used=games.clock_used_s(g.started_at, now, g.time_limit_s) if state.done else None,
-        number=number, of=of, png=lambda cell: s.images.png(g.area_id, cell))
-    return view, (g.token, state.moves_made, moves, tokens)
+
+# PostgreSQL, a move that does not end its game: all its writes in one statement, run in a
+# transaction of its own, and done only if the play's move count is still the one it was worked
+# out from (compare and set; the UPDATE's RETURNING row is what the inserts select FROM). The
+# parameters are prefixed: an UPDATE adds any parameter named as one of its table's columns
+# (a play's `token`, `outcome`) to its SET clause.
+def _typed(col, prefix: str) -> Any:
+    return cast(bindparam(prefix + col.name, type_=col.type), col.type)
+
+
+_MOVE_FIELDS = (MV.step, MV.action, MV.from_row, MV.from_col, MV.to_row, MV.to_col, MV.outcome, MV.server_at,
+                MV.reaction_ms, MV.time_left_s, MV.probs, MV.think_ms)
+_TOKEN_FIELDS = (TK.role, TK.row, TK.col, TK.token)
+
+
+@cache
+def _played(new_token: bool, touch: bool):
+    """The statement (built once per kind): the count of plays moved on, 1 or 0 (then nothing
+    was written: another request moved or ended the game since it was read)."""
+    played = (update(PLAYS).where(P.id == bindparam("b_play"), P.n_moves == bindparam("b_n"), P.status == m.STARTED)
+              .values(n_moves=bindparam("v_n_moves")).returning(P.id).cte("played"))
+    parts = [insert(MOVES).from_select([MV.play_id, *_MOVE_FIELDS], select(played.c.id, *(_typed(c, "m_") for c in _MOVE_FIELDS)))
+             .cte("moved")]
+    if new_token:
+        parts.append(insert(TOKENS).from_select([TK.play_id, *_TOKEN_FIELDS],
+                                                select(played.c.id, *(_typed(c, "t_") for c in _TOKEN_FIELDS))).cte("shown"))
+    if touch:
+        parts.append(update(PEOPLE).where(U.id == bindparam("b_person"), select(played.c.id).exists())
+                     .values(last_seen_at=bindparam("v_seen_at", type_=U.last_seen_at.type)).cte("touched"))
+    stmt = select(func.count()).select_from(played)
+    for part in parts:
+        stmt = stmt.add_cte(part)
+    return stmt
+
+
+def try_move_at_once(database, study_of: Mapping[str, LoadedStudy], token: str, cookies: Mapping[str, str],
+                     step: int, action: int, reaction_ms: float | None, now: datetime) -> tuple[View, tuple] | None:
+    """PostgreSQL: the ordinary move that does not end its game, without a transaction around
+    it: the play read as it is (no lock), the move worked out as `try_move` does, and every write
+    in one statement that is carried out only if the play still has the move count read (so a
+    move of the same game made meanwhile, by a second tab or another worker, leaves nothing
+    written). Two round trips where the locked transaction takes six or seven (its BEGIN, the
+    locked read, three or four writes, the COMMIT): a move's statements were most of its server
+    time there. Returns as `try_move`, or None with nothing written: the caller then plays the
+    move in a write transaction (try_move, or games.move for every other case)."""
+    if not 0 <= action < N_ACTIONS:
+        return None
+    with database.autocommit() as conn:
+        p = plan(conn, study_of, conn.execute(_PEEK, {"token": token}).first(), cookies, step, action, now)
+        if p is None or p.state.done:
+            return None
+        g = p.g
+        place = p.place if p.place is not None else (
+            (None, None) if g.practice else _place(conn.execute(_PLAYS, {"person": g.participant_id}).all(), g.id))
+        touch = now - g.last_seen_at >= pp.TOUCH_EVERY           # (presence.touch)
+        params = {"b_play": g.id, "b_n": g.n_moves, "v_n_moves": p.state.moves_made,
+                  **{"m_" + k: v for k, v in p.move_row(reaction_ms, now).items()}}
+        if p.new_token is not None:
+            params.update(zip(("t_role", "t_row", "t_col", "t_token"), p.new_token))
+        if touch:
+            params.update(b_person=g.participant_id, v_seen_at=now)
+        if conn.execute(_played(p.new_token is not None, touch), params).scalar_one() != 1:
+            return None
+    return p.view(m.STARTED, place, now), p.memo(place)
 
 
 def try_start(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cookies: Mapping[str, str],
-              now: datetime) -> View | None:
-    """Start the game and return its view (to render once committed), or None (nothing written)
-    if it is not the ordinary case: that is games.start's, through game_api.start, with every
-    rule and refusal."""
+              now: datetime) -> tuple[View, tuple] | None:
+    """Start the game and return its view (to render once committed) and what to `RECENT.put`
+    then (so that the game's first move needs no read of its history), or None (nothing
+    written) if it is not the ordinary case: that is games.start's, through game_api.start, with
+    every rule and refusal."""
     if len(token) > games.MAX_TOKEN:
         return None
     conn = db.connection()
@@ -227,16 +345,14 @@ def try_start(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cook
     if now - g.last_seen_at >= pp.TOUCH_EVERY:           # (presence.touch)
         conn.execute(_SET_PERSON, {"b_person": g.participant_id, "last_seen_at": now})
 
-    number = of = None
-    if not g.practice:
-        scored = pp.scored_of(plays)
-        number, of = [x.id for x in scored].index(g.id) + 1, len(scored)
+    place = (None, None) if g.practice else _place(plays, g.id)
     state = GameState(s.grid, (g.start_row, g.start_col), (g.goal_row, g.goal_col), g.max_moves)
-    return partial(
+    view = partial(
         games.render, s.grid, token=g.token, practice=g.practice, status=m.STARTED, max_moves=g.max_moves,
         time_limit_s=g.time_limit_s, state=state, tokens=tokens,
         time_left=None if deadline is None else (deadline - now).total_seconds(), time_used=None,
-        number=number, of=of, png=lambda cell: s.images.png(g.area_id, cell))
+        number=place[0], of=place[1], png=lambda cell: s.images.png(g.area_id, cell))
+    return view, (g.token, 0, (), tokens, place)
 
 
 def _next_game(plays, state: str):

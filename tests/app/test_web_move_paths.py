@@ -1,7 +1,8 @@
 """The ordinary move and the ordinary start have two implementations: SQL Core
 (app/services/next_move.py, the fast paths) and the ORM (games.move and games.start, every other
-case). Random studies played both ways, with the same clock and the same assignment, must give
-the same answers and store the same rows."""
+case); on PostgreSQL a move that does not end its game has a third, one statement without a
+transaction (try_move_at_once). Random studies played each way, with the same clock and the same
+assignment, must give the same answers and store the same rows."""
 
 from __future__ import annotations
 
@@ -19,7 +20,10 @@ from app.main import create_app  # noqa: E402
 from app.services import assignment, next_move  # noqa: E402
 from app.settings import Settings  # noqa: E402
 from helpers import FakeClock, build_test_dataset, study_toml  # noqa: E402
-from pgtest import db_url  # noqa: E402
+from pgtest import backend, db_url  # noqa: E402
+
+ON_POSTGRES = backend() == "postgresql"
+MOVE_PATH = "try_move_at_once" if ON_POSTGRES else "try_move"     # the ordinary move's first try
 
 
 @pytest.fixture(scope="module")
@@ -41,13 +45,17 @@ def session(c) -> dict:
     return {**s, "current": s.get("current") and normal(s["current"])}
 
 
-def play_study(tmp_path, dataset, monkeypatch, seed: int, fast: bool, store_practice: bool = True):
+def play_study(tmp_path, dataset, monkeypatch, seed: int, fast: bool, store_practice: bool = True,
+               at_once: bool = True):
     """One participant plays a practice game and every scored game with random moves, pauses,
-    retried and late moves. Returns (the answers, the stored rows)."""
+    retried and late moves (`fast`: through the Core paths; `at_once`: PostgreSQL's single-statement
+    move among them). Returns (the answers, the stored rows)."""
     rng = random.Random(seed)
     pick = random.Random(seed + 1000)          # the assignment's draws, the same in both runs
     for name in ("random", "shuffle", "choice", "sample", "randrange"):
         monkeypatch.setattr(assignment._rng, name, getattr(pick, name))
+    if not (fast and at_once):
+        monkeypatch.setattr(next_move, "try_move_at_once", lambda *a, **k: None)
     if not fast:
         monkeypatch.setattr(next_move, "try_move", lambda *a, **k: None)
         monkeypatch.setattr(next_move, "try_start", lambda *a, **k: None)
@@ -140,9 +148,30 @@ def test_fast_and_orm_moves_agree(tmp_path, dataset, monkeypatch, seed):
     assert any(x[0] == 200 for x in fast[0] if isinstance(x, tuple))
 
 
+@pytest.mark.skipif(not ON_POSTGRES, reason="the single-statement move is PostgreSQL's (AIRLOC_TEST_DATABASE=postgresql)")
+@pytest.mark.parametrize("seed", [5, 6])
+def test_at_once_and_locked_moves_agree(tmp_path, dataset, monkeypatch, seed):
+    at_once = play_study(tmp_path / "once", dataset, monkeypatch, seed, fast=True)
+    monkeypatch.undo()
+    locked = play_study(tmp_path / "locked", dataset, monkeypatch, seed, fast=True, at_once=False)
+    assert at_once[0] == locked[0]
+    for table in at_once[1]:
+        assert at_once[1][table] == locked[1][table], table
+
+
+def seeded_assignment(monkeypatch, seed: int) -> None:
+    """The assignment's draws from a seeded generator (the same games every run)."""
+    pick = random.Random(seed)
+    for name in ("random", "shuffle", "choice", "sample", "randrange"):
+        monkeypatch.setattr(assignment._rng, name, getattr(pick, name))
+
+
 def spied(tmp_path, dataset, monkeypatch, path: str):
     """An app whose Core path `path` (a next_move function) records what it returned, with a
-    participant consented in one browser: (app, the browser, the list of returns)."""
+    participant consented in one browser: (app, the browser, the list of returns). The practice
+    game is one that its first moves right (2) or down-left (5) do not win, so a first move is an
+    ordinary one that does not end the game."""
+    seeded_assignment(monkeypatch, 7)
     taken = []
     real = getattr(next_move, path)
     monkeypatch.setattr(next_move, path, lambda *a, **k: taken.append(r := real(*a, **k)) or r)
@@ -157,7 +186,7 @@ def spied(tmp_path, dataset, monkeypatch, path: str):
 def test_fast_path_is_taken(tmp_path, dataset, monkeypatch):
     """The ordinary move goes through the Core path (the equality above would hold trivially
     if it never did)."""
-    app, c, taken = spied(tmp_path, dataset, monkeypatch, "try_move")
+    app, c, taken = spied(tmp_path, dataset, monkeypatch, MOVE_PATH)
     g = c.post(f"/api/games/{c.post('/api/s/t/practice').json()['game']}/start").json()
     assert c.post(f"/api/games/{g['game']}/moves", json={"step": 0, "action": 2}).status_code == 200
     assert c.post(f"/api/games/{g['game']}/moves", json={"step": 0, "action": 2}).json()["repeated"] is True
@@ -195,10 +224,11 @@ def test_fast_session_view_is_taken_between_games_only(tmp_path, dataset, monkey
 
 
 def test_a_games_history_is_read_again_once_another_worker_has_moved(tmp_path, dataset, monkeypatch):
-    """The Core path keeps a game's moves and tokens from its last move (next_move.RECENT) and
-    uses them only while the move count read under the play's lock still matches. A move made
-    elsewhere (another worker; here the ORM path, which leaves the memo behind) raises the count,
-    so the next move reads the history from the database and answers as if there were no memo."""
+    """The Core path keeps a game's moves and tokens from its start and its last move
+    (next_move.RECENT) and uses them only while the move count read with the play still matches.
+    A move made elsewhere (another worker; here the ORM path, which leaves the memo behind)
+    raises the count, so the next move reads the history from the database and answers as if
+    there were no memo."""
     pick = random.Random(7)                    # a practice game these four moves do not win
     for name in ("random", "shuffle", "choice", "sample", "randrange"):
         monkeypatch.setattr(assignment._rng, name, getattr(pick, name))
@@ -217,14 +247,14 @@ def test_a_games_history_is_read_again_once_another_worker_has_moved(tmp_path, d
         assert r.status_code == 200, r.text
         return r.json()
 
-    move(0, 2)                                   # no memo yet: read from the database
+    move(0, 2)                                   # the memo of the start
     move(1, 2)                                   # the memo of move 0
-    real_try = next_move.try_move
-    monkeypatch.setattr(next_move, "try_move", lambda *a, **k: None)
-    elsewhere = move(2, 4)                       # as another worker would: the memo is now behind
-    monkeypatch.setattr(next_move, "try_move", real_try)
+    with monkeypatch.context() as orm_only:
+        orm_only.setattr(next_move, "try_move", lambda *a, **k: None)
+        orm_only.setattr(next_move, "try_move_at_once", lambda *a, **k: None)
+        elsewhere = move(2, 4)                   # as another worker would: the memo is now behind
     after = move(3, 6)
-    assert [x is not None for x in got] == [False, True, False]
+    assert [x is not None for x in got] == [True, True, False]
     next_move.RECENT.clear()
     fresh = c.get(f"/api/games/{g['game']}").json()
     assert normal(after) == {**normal(fresh), "repeated": False}      # path, seen cells, position, image
@@ -307,4 +337,49 @@ def test_page_views_write_only_when_the_participant_is_due_to_be_seen(tmp_path, 
         db.commit()
     assert c.get("/s/t/instructions").status_code == 200
     assert seen["writes"] == 2 and last_seen()[1] == m.CONSENTED      # back: restored, in a write
+    app.state.sessions.dispose()
+
+
+@pytest.mark.skipif(not ON_POSTGRES, reason="the single-statement move is PostgreSQL's (AIRLOC_TEST_DATABASE=postgresql)")
+def test_a_move_made_meanwhile_leaves_the_single_statement_move_unwritten(tmp_path, dataset, monkeypatch):
+    """try_move_at_once reads the play without a lock; its one statement writes only if the
+    play's move count is still the one it read. Here a second tab's copy of the same move is
+    stored between the read and the statement: the statement writes nothing, and the locked path
+    answers the first request as the repeat it now is. One move stored, no error."""
+    app, c, taken = spied(tmp_path, dataset, monkeypatch, "try_move_at_once")
+    token = c.post(f"/api/games/{c.post('/api/s/t/practice').json()['game']}/start").json()["game"]
+    real_played, raced = next_move._played, []
+
+    def played_after_another_tab(*kinds):
+        if not raced:                             # once: the other tab's request, played to its commit
+            raced.append(True)
+            from app.services import game_api
+            with monkeypatch.context() as locked_only:
+                locked_only.setattr(next_move, "try_move_at_once", lambda *a, **k: None)
+                other = game_api.move(app.state.db, app.state.studies, token, dict(c.cookies), 0, 5, None,
+                                      app.state.services.clock())
+            raced.append(other)
+        return real_played(*kinds)
+    monkeypatch.setattr(next_move, "_played", played_after_another_tab)
+    r = c.post(f"/api/games/{token}/moves", json={"step": 0, "action": 5})
+    assert r.status_code == 200 and r.json()["repeated"] is True and r.json()["moves_made"] == 1
+    assert raced[1]["repeated"] is False and raced[1]["status"] == "playing" and taken == [None]
+    with app.state.sessions() as db:
+        assert db.execute(select(m.Move.step, m.Move.action)).all() == [(0, 5)]
+        assert db.scalar(select(m.Play.n_moves).where(m.Play.token == token)) == 1
+    app.state.sessions.dispose()
+
+
+@pytest.mark.skipif(not ON_POSTGRES, reason="the single-statement move is PostgreSQL's (AIRLOC_TEST_DATABASE=postgresql)")
+def test_the_move_that_ends_a_game_takes_the_locked_path(tmp_path, dataset, monkeypatch):
+    """A move that ends its game (and may finish the participant) is played in a write
+    transaction: the single-statement path declines it before writing."""
+    app, c, taken = spied(tmp_path, dataset, monkeypatch, "try_move_at_once")
+    g = c.post(f"/api/games/{c.post('/api/s/t/practice').json()['game']}/start").json()
+    while g["status"] == "playing":
+        g = c.post(f"/api/games/{g['game']}/moves", json={"step": g["moves_made"], "action": 0}).json()
+    assert [x is not None for x in taken] == [True] * (g["moves_made"] - 1) + [False]
+    with app.state.sessions() as db:
+        assert db.scalar(select(m.Play.status).where(m.Play.token == g["game"])) == m.DONE
+        assert len(db.scalars(select(m.Move.id)).all()) == g["moves_made"]
     app.state.sessions.dispose()
