@@ -88,8 +88,12 @@ POINTS: tuple[Point, ...] = (
     Point("agent", "position_freq",
           "power", "position encoding frequencies 1/100^(2i/d); here d = 128, the width of one axis's code",
           "exp", "frequency exp(-0.01 j) for even column j of each axis's 128 values (WEIGHTS.md section 3)",
-          "not measured (without any position encoding: 48.1 % against 76.0 % on validation, "
-          "`airloc-no-position.pt`, docs/training.md)"),
+          "validation, the reference schedule on embedder-24k, dense games: the text's frequencies 77.3 / 77.4 % "
+          "(2 training seeds, `airloc-emb24k-pepower-seed0..1`, not committed) against 77.8 ± 1.1 % (5 seeds, "
+          "`airloc-emb24k-seed0..4`), -0.5 points (95% CI over source images -2.8 to +1.0): no difference these "
+          "runs can show; by distance 85.6 / 73.0 / 73.8 / 76.9 against 83.5 / 71.6 / 78.5 / 77.6 %; fixed list "
+          "77.3 against 79.9 % (docs/training.md, \"Levers\"). Without any position encoding: 48.1 % against "
+          "76.0 % (`airloc-no-position.pt`)"),
     Point("agent", "position_index",
           UNSTATED, "not stated; the preset keeps the cell's row and column",
           "pixel_over_patch", "index trunc(52 * cell / 48): equal to the cell for cells -4..11 (WEIGHTS.md section 3)",
