@@ -78,8 +78,11 @@ POINTS: tuple[Point, ...] = (
           1e-4, "Adam, learning rate 1e-4",
           1e-4, f"{RUN_CONFIG}: RL_learning_rate = 1e-4, Adam (training/train_agent.py)",
           "validation (4 flips) after 1,000 / 2,000 / 4,000 steps, per_step reward: 61.3 / 65.1 / 68.0 % at "
-          "1e-4, 66.3 / 68.5 / 73.7 % at 1e-3 (docs/training.md, \"The schedule\"); why the default and every "
-          "committed agent use 1e-3"),
+          "1e-4, 66.3 / 68.5 / 73.7 % at 1e-3 (docs/training.md, \"The schedule\"); on the reference schedule on "
+          "embedder-24k, one seed at 1e-4 with no drop (`--lr 1e-4 --lr-drop 1`) had its best validation over 4 "
+          "flips at 0.734 up to step 6,750 of 12,000 (stopped there: the machine restarted and its run folder "
+          "was lost), where two lr-1e-3 seeds had already reached 0.791 (seed 1, step 6,500) and 0.785 (seed 4, "
+          "step 5,500): why the default and every committed agent use 1e-3"),
     Point("agent", "lr_drop",
           1.0, "one learning rate throughout",
           1.0, "training/train_agent.py steps Adam at RL_learning_rate throughout; no schedule",
