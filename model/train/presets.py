@@ -58,10 +58,13 @@ POINTS: tuple[Point, ...] = (
           True, f"{RUN_CONFIG}: RL_freeze_patch_embedder = True; the released agent's patch_emb.* equal the "
                 "released embedder bit for bit and its info.json counts 536,584 trainable parameters, the "
                 "LSTM and head only (WEIGHTS.md section 1)",
-          "not measured to the end for fine-tuning throughout RL: one seed with the embedder at the agent's "
-          "lr 1e-3 scored 0.44-0.55 at steps 1,000-3,250 against the frozen seeds' 0.66-0.75 (stopped); one at `--embedder-lr "
-          "1e-4` ran 1-3 points below them up to step 6,500 of 12,000 (validation over 4 flips; "
-          "docs/results/ablations-val.md). The one fine-tuned checkpoint, "
+          "validation, the 12,000-step schedule, one seed, dense games: fine-tuned throughout RL (`--fine-tune "
+          "--embedder-lr 1e-4`, `airloc-fine-tune-rl.pt`) 73.9 % against 76.3 % frozen (`airloc-12k.pt`, the "
+          "same seed), -2.4 points (95% CI -3.7 to +0.2), and against the frozen 5 seeds' 75.7 ± 0.9; fixed list "
+          "72.7 against 75.0 % (docs/results/ablations-val.md): no gain, at ~14x the training time (no embedding "
+          "cache); with the embedder at the agent's lr 1e-3 one seed scored 0.44-0.55 over 4 flips at steps "
+          "1,000-3,250 against the frozen seeds' 0.66-0.75 (stopped). Trained from scratch with the agent "
+          "(`airloc-embedder-scratch.pt`): 46.7 % dense, -29.7 points. The one earlier fine-tuned checkpoint, "
           "`airloc-fine-tuned.pt`, is another setting: 600 steps at lr 1e-4 after the frozen seed-0 run took "
           "validation from 78.1 to 72.4 % (4 flips) (docs/training.md)"),
     Point("agent", "reward",
