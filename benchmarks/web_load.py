@@ -1,7 +1,8 @@
 """A study launch over real HTTP: N simulated participants arrive within a few seconds and play
 the whole study (entry link, consent, instructions, a practice game, every scored game, the end
 page), as a browser would (each move followed by the new patch image), paced like people or
-flat out. Prints JSON: per-endpoint p50/p95/p99, errors, moves acknowledged vs stored, load.
+flat out. Prints JSON: per-endpoint p50/p95/p99, errors, moves acknowledged vs stored, load,
+and `cpu_utilisation`, the share of the cores the run's own processes used.
 
     python benchmarks/web_load.py [--participants 200] [--arrival-s 10] [--pace 0.5 2.0 | --flat-out]
                                   [--games 12] [--db URL | --postgres] [--workers N] [--agent-worker]
@@ -320,6 +321,10 @@ def main() -> None:
         "server_cpu_ms_per_request": round(1000 * sum(cpu["server"]) / max(1, sum(len(v) for v in st.lat.values())), 2)
         if "server" in cpu else None,
         "load_generator_cpu_s": round(client_cpu, 1),      # this script's own CPU (same machine)
+        # the share of the machine's cores that the run itself used (server, agent worker,
+        # database, this script): near 1 the requests queue for a core, and no code change that
+        # leaves it there can bring the tail down; other processes' CPU is not counted
+        "cpu_utilisation": round((sum(u + k_ for u, k_ in cpu.values()) + client_cpu) / (wall * (os.cpu_count() or 1)), 2),
         "load_generator_loop_lag_ms": {"p50": pct(st.loop_lag, 0.5), "p99": pct(st.loop_lag, 0.99),
                                        "max": round(max(st.loop_lag, default=0) * 1000, 1)},
         "researcher_page_after_ms": researcher_ms,
