@@ -76,7 +76,9 @@ POINTS: tuple[Point, ...] = (
           "complex 74.7 ± 1.1 % dense, -1.0 points (-3.4 to +0.5) (docs/results/ablations-val.md, \"Seeds\"), why per_step "
           "is the default; seed 0 alone: 4 flips per_step 76.0 %, simple 77.2 %, "
           "complex 76.5 %; test 69.3 / 68.2 / 71.6 % (docs/training.md, docs/results/dubai-test.md). "
-          "per_step_goal not measured"),
+          "The authors' per_step_goal, 5 seeds: 75.3 ± 0.6 % dense, -0.4 points (95% CI -1.5 to +1.4), fixed "
+          "list 74.1 ± 2.6: no difference these runs can show (`airloc-reward-step-goal*`, not committed; "
+          "docs/results/deviations-val.md)"),
     Point("agent", "lr",
           1e-4, "Adam, learning rate 1e-4",
           1e-4, f"{RUN_CONFIG}: RL_learning_rate = 1e-4, Adam (training/train_agent.py)",
@@ -89,8 +91,12 @@ POINTS: tuple[Point, ...] = (
     Point("agent", "lr_drop",
           1.0, "one learning rate throughout",
           1.0, "training/train_agent.py steps Adam at RL_learning_rate throughout; no schedule",
-          "not measured on its own (it comes with lr 1e-3 in the default and the committed runs: a 10x drop "
-          "after 75 % of the steps, 80 % in the 30,000-step schedule)"),
+          "validation, the 12,000-step schedule at lr 1e-3, 5 training seeds each, dense games: one learning "
+          "rate throughout (`--lr-drop 1`, `airloc-no-lr-drop*`, not committed) 74.1 ± 1.2 % against 75.7 ± 0.9 % "
+          "with the 10x drop after 75 % of the steps (`airloc-12k*.pt`), -1.6 points for no drop (95% CI over "
+          "source images -2.6 to -0.4), a little at every distance (80.6 / 67.2 / 73.5 / 75.2 against 82.6 / "
+          "69.6 / 74.2 / 76.5 %); fixed list 74.0 ± 2.9 against 73.6 ± 2.6 (docs/results/deviations-val.md). "
+          "The 30,000-step schedule drops after 80 %"),
     Point("agent", "position_freq",
           "power", "position encoding frequencies 1/100^(2i/d); here d = 128, the width of one axis's code",
           "exp", "frequency exp(-0.01 j) for even column j of each axis's 128 values (WEIGHTS.md section 3)",
@@ -103,13 +109,20 @@ POINTS: tuple[Point, ...] = (
     Point("agent", "position_index",
           UNSTATED, "not stated; the preset keeps the cell's row and column",
           "pixel_over_patch", "index trunc(52 * cell / 48): equal to the cell for cells -4..11 (WEIGHTS.md section 3)",
-          "not measured"),
+          "validation, the 12,000-step schedule, one seed, dense games: 77.3 % (`airloc-pos-pixel`, not committed) "
+          "against 76.3 % (`airloc-12k.pt`, the same seed), +1.0 points (95% CI -1.5 to +5.4); on 5 x 5 it "
+          "changes only cells 5 or more off the area, so the difference is the run's own noise (two seeds of the "
+          "reference differ by up to 2.3) (docs/results/deviations-val.md)"),
     Point("agent", "position_table",
           UNSTATED, "not stated; the preset computes the code for any position",
           29, "codes looked up in a 29-row table, negative indices counted from its end (row -1 is table row 28; "
               "WEIGHTS.md section 3)",
-          "not measured in training; on the imported weights, clamping instead of wrapping changes forced-probe "
-          "probabilities by up to 0.88 (WEIGHTS.md section 3)"),
+          "validation, the 12,000-step schedule, 5 training seeds each, dense games: the 29-row table "
+          "(`--position-table 29`, `airloc-pos-table*`, not committed) 74.0 ± 2.5 % against 75.7 ± 0.9 % with "
+          "codes computed (`airloc-12k*.pt`), -1.7 points (95% CI over source images -2.8 to -0.4), most at "
+          "distance 1 (78.3 against 82.6 %); its seed 0 alone was +1.5 (+0.4 to +3.2); fixed list 75.8 ± 1.2 "
+          "against 73.6 ± 2.6 (docs/results/deviations-val.md). On the imported weights, clamping instead of "
+          "wrapping changes forced-probe probabilities by up to 0.88 (WEIGHTS.md section 3)"),
     Point("agent", "logits_in_input",
           False, "the LSTM reads the 256-d embedding (plus position code) only",
           True, "LSTM input [embedding + position ; the embedder's 8 logits], 264 values: rnn.weight_ih_l0 is "
@@ -137,7 +150,11 @@ POINTS: tuple[Point, ...] = (
     Point("agent", "norm_cap",
           UNSTATED, "not stated; the preset keeps one group per distance",
           6, "normalize_grid: one group for each distance 1..5 and one for every distance above 5",
-          "not measured (it changes only moves chosen 6 or more cells from the goal, off the area)"),
+          "validation, the 12,000-step schedule, one seed, dense games, with the distance-left grouping it "
+          "applies to: 74.1 % capped (`--norm-group current --norm-cap 6`, `airloc-norm-cap`, not committed) "
+          "against 74.6 % uncapped (`airloc-norm-current.pt`, the same seed), -0.5 points (95% CI -3.5 to +1.9): "
+          "no difference (it changes only moves 6 or more cells from the goal, off the area) "
+          "(docs/results/deviations-val.md)"),
     Point("agent", "difficulty",
           "pairs", "training games drawn uniformly over (start, goal) pairs",
           "pairs", "utils/training_utils.py and utils/utils.py, get_random_crops: start uniform over the 25 cells, "
@@ -153,8 +170,11 @@ POINTS: tuple[Point, ...] = (
           UNSTATED, "not stated; the preset keeps black",
           "mean", "the crop pads the normalised area with zeros: an off-area patch is the mean colour, exactly 0 "
                   "after normalisation (WEIGHTS.md section 5)",
-          "not measured in training; on the imported weights, black instead changes forced-probe probabilities by "
-          "up to 0.99 (WEIGHTS.md section 5)"),
+          "validation, the 12,000-step schedule, 5 training seeds each, dense games: the mean colour "
+          "(`--off-area-fill mean`, `airloc-off-mean*`, not committed) 73.9 ± 1.8 % against 75.7 ± 0.9 % black "
+          "(`airloc-12k*.pt`), -1.8 points for the mean colour (95% CI over source images -3.1 to -0.5); fixed "
+          "list 74.4 ± 2.2 against 73.6 ± 2.6 (docs/results/deviations-val.md). On the imported weights, black "
+          "instead changes forced-probe probabilities by up to 0.99 (WEIGHTS.md section 5)"),
     # -- the Global baseline (airloc train global, model/train/global_offsets.py) -----------------
     Point("global", "jumps",
           "all", "Global chooses among all 80 relative offsets, most of which leave the area",
