@@ -3,12 +3,22 @@
 Handlers are plain functions (run in the thread pool, never on the event loop) that parse and
 call one use case of app/services/game_api.py; each use case is one transaction that is
 committed before the handler returns, so what it answered is what is stored.
+
+A handler returns its response model's JSON itself (`lean`), made in the same worker thread:
+returned as a plain value, FastAPI validates it in a second trip to the thread pool, and each
+trip costs a wake-up of a worker thread and of the event loop, contended for the interpreter
+lock at a launch (benchmarks/web_load.py; docs/study.md, fifteenth round). `response_model`
+stays for the API's schema.
 """
 
 from __future__ import annotations
 
+from functools import cache
+from typing import Any
+
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
+from pydantic import BaseModel, TypeAdapter
 
 from app.deps import AppState, Now, StudyDep
 from app.schemas import ErrorOut, EventIn, GameOut, MoveIn, SessionOut
@@ -19,19 +29,32 @@ router = APIRouter(prefix="/api", responses=ERRORS)
 LEAN = {"response_model_exclude_none": True}   # fields a view does not have are left out
 
 
+@cache
+def _adapter(model: type[BaseModel]) -> TypeAdapter:
+    return TypeAdapter(model)
+
+
+def lean(model: type[BaseModel], view: dict[str, Any]) -> Response:
+    """`view` checked against `model` and written as JSON without the fields it does not have,
+    as FastAPI would for `response_model=model, **LEAN`, but in the calling thread."""
+    adapter = _adapter(model)
+    return Response(adapter.dump_json(adapter.validate_python(view), exclude_none=True),
+                    media_type="application/json")
+
+
 @router.get("/s/{study_id}/session", response_model=SessionOut, **LEAN)
 def get_session(s: StudyDep, request: Request, app: AppState, t: Now):
-    return api.session_view(app.db, s, request.cookies, t)
+    return lean(SessionOut, api.session_view(app.db, s, request.cookies, t))
 
 
 @router.post("/s/{study_id}/practice", response_model=GameOut, **LEAN)
 def new_practice(s: StudyDep, request: Request, app: AppState, t: Now):
-    return api.new_practice(app.db, s, request.cookies, t)
+    return lean(GameOut, api.new_practice(app.db, s, request.cookies, t))
 
 
 @router.post("/s/{study_id}/scored", response_model=SessionOut, **LEAN)
 def begin_scored(s: StudyDep, request: Request, app: AppState, t: Now):
-    return api.begin_scored(app.db, s, request.cookies, t)
+    return lean(SessionOut, api.begin_scored(app.db, s, request.cookies, t))
 
 
 @router.post("/s/{study_id}/events", status_code=204)
@@ -48,24 +71,25 @@ def ping(s: StudyDep, request: Request, app: AppState, t: Now):
 
 @router.get("/games/{token}", response_model=GameOut, **LEAN)
 def get_game(token: str, request: Request, app: AppState, t: Now):
-    return api.game_state(app.db, app.studies, token, request.cookies, t)
+    return lean(GameOut, api.game_state(app.db, app.studies, token, request.cookies, t))
 
 
 @router.post("/games/{token}/start", response_model=GameOut, **LEAN)
 def start_game(token: str, request: Request, app: AppState, t: Now):
-    return api.start(app.db, app.studies, token, request.cookies, t)
+    return lean(GameOut, api.start(app.db, app.studies, token, request.cookies, t))
 
 
 @router.post("/games/{token}/moves", response_model=GameOut, **LEAN)
 def make_move(token: str, body: MoveIn, request: Request, app: AppState, t: Now):
-    return api.move(app.db, app.studies, token, request.cookies, body.step, body.action, body.reaction_ms, t)
+    return lean(GameOut, api.move(app.db, app.studies, token, request.cookies, body.step, body.action,
+                                    body.reaction_ms, t))
 
 
 @router.post("/games/{token}/timeout", response_model=GameOut, **LEAN)
 def clock_ran_out(token: str, request: Request, app: AppState, t: Now):
     """The browser's countdown reached zero: the server ends the game if its own clock agrees
     (if not, the answer says how much time is really left)."""
-    return api.game_state(app.db, app.studies, token, request.cookies, t)
+    return lean(GameOut, api.game_state(app.db, app.studies, token, request.cookies, t))
 
 
 @router.get("/img/{token}", include_in_schema=False)

@@ -17,10 +17,13 @@ Another worker's move raises the count, so a stale entry never matches.
 On PostgreSQL a move that does not end its game goes further (`try_move_at_once`): the play is
 read without a lock, the move worked out the same way (`plan`), and all its writes are one
 statement, its own transaction, that writes only if the play's move count is still the one read
-(compare and set): two round trips instead of the locked transaction's six or seven. A move of
-the same game made in between (a second tab, another worker) leaves it unwritten, and the
-locked path then answers. A move that ends its game, and may finish the participant, always
-takes the locked transaction (`try_move`).
+(compare and set) and the participant is still as read (state and cookie): two round trips
+instead of the locked transaction's six or seven. The memo keeps the play's row too, as this
+process last moved or started it, so the next move of the game skips the read: one round trip,
+the statement itself checking what could have changed since. A move of the same game made in
+between (a second tab, another worker), or a participant changed meanwhile, leaves it
+unwritten, and the locked path then answers. A move that ends its game, and may finish the
+participant, always takes the locked transaction (`try_move`).
 
 Only the ordinary case comes here; anything else - no or someone else's cookie, a repeated or
 wrong step, a game not running, a deadline passed, a participant back after a timeout - returns
@@ -69,6 +72,7 @@ _PEEK = (select(P.id, P.token, P.study_id, P.participant_id, P.practice, P.statu
                 G.max_moves, U.state, U.cookie_hash, U.last_seen_at)
          .select_from(PLAYS.join(GAMES, G.key == P.game_key).join(PEOPLE, U.id == P.participant_id))
          .where(P.token == bindparam("token")))
+Peek = namedtuple("Peek", _PEEK.selected_columns.keys())      # a play as _PEEK reads it, for the memo
 _PLAY = _PEEK.with_for_update(of=PLAYS, key_share=True)   # PostgreSQL: one move of a game at a time
 # (NO KEY UPDATE: it excludes another move or start of the play, not an insert naming the play)
 _MOVES = (select(MV.step, MV.action, MV.from_row, MV.from_col, MV.to_row, MV.to_col)
@@ -103,13 +107,13 @@ StoredMove = namedtuple("StoredMove", "step action from_row from_col to_row to_c
 
 class Recent:
     """The moves, tokens and place in the study (number, of) of the plays this process moved or
-    started lately, as they were after their n-th move (bounded; the least recently used go
-    first). Filled only once a transaction has committed, so it never holds a move the database
-    does not."""
+    started lately, as they were after their n-th move, and the play's row then (a `Peek`, for a
+    game still running; bounded, the least recently used go first). Filled only once a
+    transaction has committed, so it never holds a move the database does not."""
 
     def __init__(self, size: int = 20_000):
         self.size = size
-        self._by_token: OrderedDict[str, tuple[int, tuple, tuple, tuple]] = OrderedDict()
+        self._by_token: OrderedDict[str, tuple[int, tuple, tuple, tuple, Peek | None]] = OrderedDict()
         self._lock = threading.Lock()
 
     def get(self, token: str, n_moves: int) -> tuple[tuple, tuple, tuple] | None:
@@ -120,12 +124,28 @@ class Recent:
             self._by_token.move_to_end(token)
             return hit[1], hit[2], hit[3]
 
-    def put(self, token: str, n_moves: int, moves: tuple, tokens: tuple, place: tuple) -> None:
+    def latest(self, token: str) -> tuple[Peek, tuple, tuple, tuple] | None:
+        """The play as this process last left it, with its history: what it would read now
+        unless another request has changed the play or its participant since (the caller's
+        statement checks)."""
         with self._lock:
-            self._by_token[token] = (n_moves, moves, tokens, place)
+            hit = self._by_token.get(token)
+            if hit is None or hit[4] is None:
+                return None
+            self._by_token.move_to_end(token)
+            return hit[4], hit[1], hit[2], hit[3]
+
+    def put(self, token: str, n_moves: int, moves: tuple, tokens: tuple, place: tuple,
+            play: Peek | None = None) -> None:
+        with self._lock:
+            self._by_token[token] = (n_moves, moves, tokens, place, play)
             self._by_token.move_to_end(token)
             while len(self._by_token) > self.size:
                 self._by_token.popitem(last=False)
+
+    def forget(self, token: str) -> None:
+        with self._lock:
+            self._by_token.pop(token, None)
 
     def clear(self) -> None:
         with self._lock:
@@ -164,13 +184,16 @@ class Planned(NamedTuple):
             number=place[0], of=place[1], png=lambda cell: s.images.png(g.area_id, cell))
 
     def memo(self, place: tuple) -> tuple:
-        """What `RECENT.put` takes once the move is committed."""
-        return self.g.token, self.state.moves_made, self.moves, self.tokens, place
+        """What `RECENT.put` takes once the move is committed (the play's row after it, while
+        the game runs on)."""
+        play = None if self.state.done else Peek(*self.g)._replace(n_moves=self.state.moves_made)
+        return self.g.token, self.state.moves_made, self.moves, self.tokens, place, play
 
 
 def plan(conn, study_of: Mapping[str, LoadedStudy], g, cookies: Mapping[str, str], step: int, action: int,
-         now: datetime) -> Planned | None:
-    """The move `step`, `action` of the play row `g`, if it is the ordinary case (else None)."""
+         now: datetime, known: tuple | None = None) -> Planned | None:
+    """The move `step`, `action` of the play row `g`, if it is the ordinary case (else None).
+    `known`: the play's history (moves, tokens, place) as the memo has it with `g`."""
     if not 0 <= action < N_ACTIONS:
         return None
     if g is None or g.study_id not in study_of or g.status != m.STARTED or g.state == m.TIMED_OUT:
@@ -180,7 +203,8 @@ def plan(conn, study_of: Mapping[str, LoadedStudy], g, cookies: Mapping[str, str
     if not pp.holds(cookies, g.study_id, g.cookie_hash):
         return None
     s = study_of[g.study_id]
-    known = RECENT.get(g.token, g.n_moves)
+    if known is None:
+        known = RECENT.get(g.token, g.n_moves)
     if known is not None:
         moves, tokens, place = known
     else:
@@ -248,9 +272,11 @@ def try_move(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cooki
 
 # PostgreSQL, a move that does not end its game: all its writes in one statement, run in a
 # transaction of its own, and done only if the play's move count is still the one it was worked
-# out from (compare and set; the UPDATE's RETURNING row is what the inserts select FROM). The
-# parameters are prefixed: an UPDATE adds any parameter named as one of its table's columns
-# (a play's `token`, `outcome`) to its SET clause.
+# out from and its participant's state and cookie are still the ones read (compare and set; the
+# UPDATE's RETURNING row is what the inserts select FROM). The last-seen time is touched by the
+# statement's own test of the stored value (presence.touch's rule), so a play read from the memo
+# touches exactly as one read now would. The parameters are prefixed: an UPDATE adds any
+# parameter named as one of its table's columns (a play's `token`, `outcome`) to its SET clause.
 def _typed(col, prefix: str) -> Any:
     return cast(bindparam(prefix + col.name, type_=col.type), col.type)
 
@@ -261,19 +287,24 @@ _TOKEN_FIELDS = (TK.role, TK.row, TK.col, TK.token)
 
 
 @cache
-def _played(new_token: bool, touch: bool):
+def _played(new_token: bool):
     """The statement (built once per kind): the count of plays moved on, 1 or 0 (then nothing
-    was written: another request moved or ended the game since it was read)."""
-    played = (update(PLAYS).where(P.id == bindparam("b_play"), P.n_moves == bindparam("b_n"), P.status == m.STARTED)
+    was written: another request moved or ended the game, or changed its participant, since the
+    play was read)."""
+    as_read = (select(U.id).where(U.id == bindparam("b_person"), U.state == bindparam("b_state"),
+                                  U.cookie_hash == bindparam("b_hash")).exists())
+    played = (update(PLAYS).where(P.id == bindparam("b_play"), P.n_moves == bindparam("b_n"), P.status == m.STARTED,
+                                  as_read)
               .values(n_moves=bindparam("v_n_moves")).returning(P.id).cte("played"))
     parts = [insert(MOVES).from_select([MV.play_id, *_MOVE_FIELDS], select(played.c.id, *(_typed(c, "m_") for c in _MOVE_FIELDS)))
              .cte("moved")]
     if new_token:
         parts.append(insert(TOKENS).from_select([TK.play_id, *_TOKEN_FIELDS],
                                                 select(played.c.id, *(_typed(c, "t_") for c in _TOKEN_FIELDS))).cte("shown"))
-    if touch:
-        parts.append(update(PEOPLE).where(U.id == bindparam("b_person"), select(played.c.id).exists())
-                     .values(last_seen_at=bindparam("v_seen_at", type_=U.last_seen_at.type)).cte("touched"))
+    parts.append(update(PEOPLE).where(U.id == bindparam("b_person"),
+                                      U.last_seen_at <= bindparam("b_seen_before", type_=U.last_seen_at.type),
+                                      select(played.c.id).exists())
+                 .values(last_seen_at=bindparam("v_seen_at", type_=U.last_seen_at.type)).cte("touched"))
     stmt = select(func.count()).select_from(played)
     for part in parts:
         stmt = stmt.add_cte(part)
@@ -283,30 +314,36 @@ def _played(new_token: bool, touch: bool):
 def try_move_at_once(database, study_of: Mapping[str, LoadedStudy], token: str, cookies: Mapping[str, str],
                      step: int, action: int, reaction_ms: float | None, now: datetime) -> tuple[View, tuple] | None:
     """PostgreSQL: the ordinary move that does not end its game, without a transaction around
-    it: the play read as it is (no lock), the move worked out as `try_move` does, and every write
-    in one statement that is carried out only if the play still has the move count read (so a
-    move of the same game made meanwhile, by a second tab or another worker, leaves nothing
-    written). Two round trips where the locked transaction takes six or seven (its BEGIN, the
-    locked read, three or four writes, the COMMIT): a move's statements were most of its server
-    time there. Returns as `try_move`, or None with nothing written: the caller then plays the
-    move in a write transaction (try_move, or games.move for every other case)."""
+    it: the play as the memo has it from this process's last move or start of the game, else read
+    as it is (no lock); the move worked out as `try_move` does; every write in one statement that
+    is carried out only if the play still has the move count read and its participant the state
+    and cookie (so a move of the same game made meanwhile, by a second tab or another worker,
+    leaves nothing written). One or two round trips where the locked transaction takes six or
+    seven (its BEGIN, the locked read, three or four writes, the COMMIT): a move's statements
+    were most of its server time there. Returns as `try_move`, or None with nothing written: the
+    caller then plays the move in a write transaction (try_move, or games.move for every other
+    case)."""
     if not 0 <= action < N_ACTIONS:
         return None
     with database.autocommit() as conn:
-        p = plan(conn, study_of, conn.execute(_PEEK, {"token": token}).first(), cookies, step, action, now)
+        p, memo = None, RECENT.latest(token)
+        if memo is not None:
+            p = plan(conn, study_of, memo[0], cookies, step, action, now, known=memo[1:])
+        if p is None:          # not in the memo, or the memo's play is not this move's: read it
+            p = plan(conn, study_of, conn.execute(_PEEK, {"token": token}).first(), cookies, step, action, now)
         if p is None or p.state.done:
             return None
         g = p.g
         place = p.place if p.place is not None else (
             (None, None) if g.practice else _place(conn.execute(_PLAYS, {"person": g.participant_id}).all(), g.id))
-        touch = now - g.last_seen_at >= pp.TOUCH_EVERY           # (presence.touch)
         params = {"b_play": g.id, "b_n": g.n_moves, "v_n_moves": p.state.moves_made,
+                  "b_person": g.participant_id, "b_state": g.state, "b_hash": g.cookie_hash,
+                  "b_seen_before": now - pp.TOUCH_EVERY, "v_seen_at": now,        # (presence.touch)
                   **{"m_" + k: v for k, v in p.move_row(reaction_ms, now).items()}}
         if p.new_token is not None:
             params.update(zip(("t_role", "t_row", "t_col", "t_token"), p.new_token))
-        if touch:
-            params.update(b_person=g.participant_id, v_seen_at=now)
-        if conn.execute(_played(p.new_token is not None, touch), params).scalar_one() != 1:
+        if conn.execute(_played(p.new_token is not None), params).scalar_one() != 1:
+            RECENT.forget(token)
             return None
     return p.view(m.STARTED, place, now), p.memo(place)
 
@@ -352,7 +389,12 @@ def try_start(db: Session, study_of: Mapping[str, LoadedStudy], token: str, cook
         time_limit_s=g.time_limit_s, state=state, tokens=tokens,
         time_left=None if deadline is None else (deadline - now).total_seconds(), time_used=None,
         number=place[0], of=place[1], png=lambda cell: s.images.png(g.area_id, cell))
-    return view, (g.token, 0, (), tokens, place)
+    played = Peek(id=g.id, token=g.token, study_id=g.study_id, participant_id=g.participant_id, practice=g.practice,
+                  status=m.STARTED, n_moves=0, time_limit_s=g.time_limit_s, started_at=now, deadline_at=deadline,
+                  area_id=g.area_id, start_row=g.start_row, start_col=g.start_col, goal_row=g.goal_row,
+                  goal_col=g.goal_col, max_moves=g.max_moves, state=g.state, cookie_hash=g.cookie_hash,
+                  last_seen_at=now if now - g.last_seen_at >= pp.TOUCH_EVERY else g.last_seen_at)
+    return view, (g.token, 0, (), tokens, place, played)
 
 
 def _next_game(plays, state: str):

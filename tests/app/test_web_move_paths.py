@@ -183,6 +183,53 @@ def spied(tmp_path, dataset, monkeypatch, path: str):
     return app, c, taken
 
 
+def test_answers_written_in_the_handler_are_fastapis(tmp_path, dataset, monkeypatch):
+    """The game API writes its response model's JSON in the handler's thread (app/routes/game.py,
+    `lean`); handing FastAPI the plain views instead gives the same answers and rows."""
+    from app.routes import game as game_routes
+    ours = play_study(tmp_path / "lean", dataset, monkeypatch, 7, fast=True)
+    monkeypatch.undo()
+    monkeypatch.setattr(game_routes, "lean", lambda model, view: view)
+    theirs = play_study(tmp_path / "fastapi", dataset, monkeypatch, 7, fast=True)
+    assert ours == theirs
+
+
+def test_a_game_request_takes_one_trip_to_the_thread_pool(tmp_path, dataset, monkeypatch):
+    """Each trip wakes a worker thread and then the event loop, contended for the interpreter lock
+    at a launch: a game request makes one (its handler), not a second one for FastAPI's response
+    validation."""
+    import fastapi.dependencies.utils as fastapi_deps
+    import fastapi.routing as fastapi_routing
+    trips = []
+    for module in (fastapi_routing, fastapi_deps):
+        real = module.run_in_threadpool
+
+        async def counted(func, *args, _real=real, **kwargs):
+            trips.append(func)
+            return await _real(func, *args, **kwargs)
+        monkeypatch.setattr(module, "run_in_threadpool", counted)
+    f = tmp_path / "study.toml"
+    f.write_text(study_toml(dataset.path))
+    app = create_app(Settings(database_url=db_url(tmp_path), studies=[f]))
+    c = TestClient(app, base_url="http://testserver")
+    c.post("/s/t/consent", data={"decision": "accept", "participant": "p1"}, follow_redirects=False)
+
+    def one_trip(method: str, url: str, **kw):
+        trips.clear()
+        r = c.request(method, url, **kw)
+        assert r.status_code == 200, (url, r.text)
+        assert len(trips) == 1, (url, trips)
+        return r.json()
+
+    g = one_trip("POST", "/api/s/t/practice")
+    one_trip("GET", "/api/s/t/session")
+    g = one_trip("POST", f"/api/games/{g['game']}/start")
+    one_trip("POST", f"/api/games/{g['game']}/moves", json={"step": 0, "action": 2})
+    one_trip("GET", f"/api/games/{g['game']}")
+    one_trip("POST", f"/api/games/{g['game']}/timeout")
+    app.state.sessions.dispose()
+
+
 def test_fast_path_is_taken(tmp_path, dataset, monkeypatch):
     """The ordinary move goes through the Core path (the equality above would hold trivially
     if it never did)."""
@@ -232,9 +279,11 @@ def test_a_games_history_is_read_again_once_another_worker_has_moved(tmp_path, d
     pick = random.Random(7)                    # a practice game these four moves do not win
     for name in ("random", "shuffle", "choice", "sample", "randrange"):
         monkeypatch.setattr(assignment._rng, name, getattr(pick, name))
-    got = []
-    real_get = next_move.RECENT.get
-    monkeypatch.setattr(next_move.RECENT, "get", lambda *a: got.append(r := real_get(*a)) or r)
+    got = []                                   # (which memo lookup, did it answer)
+    for kind in ("get", "latest"):               # (latest: PostgreSQL's single statement, the play too)
+        real = getattr(next_move.RECENT, kind)
+        monkeypatch.setattr(next_move.RECENT, kind,
+                            lambda *a, _real=real, _kind=kind: got.append((_kind, (r := _real(*a)) is not None)) or r)
     f = tmp_path / "study.toml"
     f.write_text(study_toml(dataset.path, time_limit_s=600))
     app = create_app(Settings(database_url=db_url(tmp_path), studies=[f]), clock=FakeClock())
@@ -254,7 +303,10 @@ def test_a_games_history_is_read_again_once_another_worker_has_moved(tmp_path, d
         orm_only.setattr(next_move, "try_move_at_once", lambda *a, **k: None)
         elsewhere = move(2, 4)                   # as another worker would: the memo is now behind
     after = move(3, 6)
-    assert [x is not None for x in got] == [True, True, False]
+    if ON_POSTGRES:     # the memo's play is a move behind, so the play is read, and its history
+        assert got == [("latest", True)] * 3 + [("get", False)]
+    else:
+        assert got == [("get", True), ("get", True), ("get", False)]
     next_move.RECENT.clear()
     fresh = c.get(f"/api/games/{g['game']}").json()
     assert normal(after) == {**normal(fresh), "repeated": False}      # path, seen cells, position, image
@@ -382,4 +434,53 @@ def test_the_move_that_ends_a_game_takes_the_locked_path(tmp_path, dataset, monk
     with app.state.sessions() as db:
         assert db.scalar(select(m.Play.status).where(m.Play.token == g["game"])) == m.DONE
         assert len(db.scalars(select(m.Move.id)).all()) == g["moves_made"]
+    app.state.sessions.dispose()
+
+
+@pytest.mark.skipif(not ON_POSTGRES, reason="the single-statement move is PostgreSQL's (AIRLOC_TEST_DATABASE=postgresql)")
+def test_a_running_games_next_move_is_one_statement(tmp_path, dataset, monkeypatch):
+    """The memo keeps the play's row from the start and from each move of this process, so the
+    next move of the game sends only its own statement (no read of the play)."""
+    from sqlalchemy import event
+    app, c, taken = spied(tmp_path, dataset, monkeypatch, "try_move_at_once")
+    token = c.post(f"/api/games/{c.post('/api/s/t/practice').json()['game']}/start").json()["game"]
+    sent = []
+    listen = lambda conn, cursor, statement, *a: sent.append(statement)       # noqa: E731
+    event.listen(app.state.db.read_engine, "before_cursor_execute", listen)
+    for step, action in enumerate((2, 5)):
+        sent.clear()
+        assert c.post(f"/api/games/{token}/moves", json={"step": step, "action": action}).status_code == 200
+        assert len(sent) == 1 and sent[0].lstrip().startswith("WITH played AS"), sent
+    event.remove(app.state.db.read_engine, "before_cursor_execute", listen)
+    assert [x is not None for x in taken] == [True, True]
+    app.state.sessions.dispose()
+
+
+@pytest.mark.skipif(not ON_POSTGRES, reason="the single-statement move is PostgreSQL's (AIRLOC_TEST_DATABASE=postgresql)")
+@pytest.mark.parametrize("change", ["cookie", "timed_out"])
+def test_a_participant_changed_since_the_memo_leaves_the_single_statement_unwritten(tmp_path, dataset, monkeypatch,
+                                                                                      change):
+    """What the memo's play says of its participant may be out of date: another worker resumed
+    them in another browser (a new cookie) or released them after an absence. The statement
+    checks both against the stored row, writes nothing, and the locked path answers from what
+    is stored: the old browser is refused (401: its cookie is nobody's now); the participant back after a timeout is played as
+    games.move plays them."""
+    app, c, taken = spied(tmp_path, dataset, monkeypatch, "try_move_at_once")
+    token = c.post(f"/api/games/{c.post('/api/s/t/practice').json()['game']}/start").json()["game"]
+    assert c.post(f"/api/games/{token}/moves", json={"step": 0, "action": 2}).status_code == 200
+    with app.state.sessions() as db:             # as another worker would leave the participant
+        p = db.scalar(select(m.Participant).where(m.Participant.external_id == "p1"))
+        if change == "cookie":
+            p.cookie_hash = "0" * 64
+        else:
+            p.state = m.TIMED_OUT
+        db.commit()
+    r = c.post(f"/api/games/{token}/moves", json={"step": 1, "action": 5})
+    assert taken[-1] is None and next_move.RECENT.latest(token) is None
+    with app.state.sessions() as db:
+        stored = db.scalars(select(m.Move.step).join(m.Play).where(m.Play.token == token)).all()
+    if change == "cookie":
+        assert r.status_code == 401 and stored == [0]       # (no participant holds that cookie now)
+    else:
+        assert r.status_code == 200 and r.json()["moves_made"] == 2 and stored == [0, 1]
     app.state.sessions.dispose()
