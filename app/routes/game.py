@@ -9,6 +9,12 @@ returned as a plain value, FastAPI validates it in a second trip to the thread p
 trip costs a wake-up of a worker thread and of the event loop, contended for the interpreter
 lock at a launch (benchmarks/web_load.py; docs/study.md, fifteenth round). `response_model`
 stays for the API's schema.
+
+The scored assignment is the one handler that waits for others: on PostgreSQL every assignment
+of a study takes the study's row lock, one at a time across all workers. At a launch hundreds
+arrive within seconds, and each waiting one held a thread of the pool (and its connection)
+until the moves queued behind them. At most ASSIGNING_AT_ONCE of a process's threads assign;
+the others wait on the event loop, holding nothing, for at most the write wait, then 503.
 """
 
 from __future__ import annotations
@@ -16,10 +22,14 @@ from __future__ import annotations
 from functools import cache
 from typing import Any
 
+import anyio
+from anyio.lowlevel import RunVar
 from fastapi import APIRouter, Request
 from fastapi.responses import Response
 from pydantic import BaseModel, TypeAdapter
+from starlette.concurrency import run_in_threadpool
 
+from app.db import Busy
 from app.deps import AppState, Now, StudyDep
 from app.schemas import ErrorOut, EventIn, GameOut, MoveIn, SessionOut
 from app.services import game_api as api
@@ -52,9 +62,29 @@ def new_practice(s: StudyDep, request: Request, app: AppState, t: Now):
     return lean(GameOut, api.new_practice(app.db, s, request.cookies, t))
 
 
+ASSIGNING_AT_ONCE = 2           # more would only wait for the study's lock, holding a thread each
+_assigning: RunVar[anyio.Semaphore] = RunVar("airloc_assigning")     # (one per event loop)
+
+
+def assigning() -> anyio.Semaphore:
+    try:
+        return _assigning.get()
+    except LookupError:
+        _assigning.set(sem := anyio.Semaphore(ASSIGNING_AT_ONCE))
+        return sem
+
+
 @router.post("/s/{study_id}/scored", response_model=SessionOut, **LEAN)
-def begin_scored(s: StudyDep, request: Request, app: AppState, t: Now):
-    return lean(SessionOut, api.begin_scored(app.db, s, request.cookies, t))
+async def begin_scored(s: StudyDep, request: Request, app: AppState, t: Now):
+    turn = assigning()
+    with anyio.move_on_after(app.db.write_wait_s) as waited:      # (only the wait for a turn)
+        await turn.acquire()
+    if waited.cancelled_caught:
+        raise Busy(f"{ASSIGNING_AT_ONCE} assignments at once in this process for {app.db.write_wait_s:.0f} s")
+    try:
+        return await run_in_threadpool(lambda: lean(SessionOut, api.begin_scored(app.db, s, request.cookies, t)))
+    finally:
+        turn.release()
 
 
 @router.post("/s/{study_id}/events", status_code=204)

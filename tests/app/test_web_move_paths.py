@@ -484,3 +484,44 @@ def test_a_participant_changed_since_the_memo_leaves_the_single_statement_unwrit
     else:
         assert r.status_code == 200 and r.json()["moves_made"] == 2 and stored == [0, 1]
     app.state.sessions.dispose()
+
+
+def test_at_most_two_assignments_of_a_process_hold_threads(tmp_path, dataset, monkeypatch):
+    """The scored assignment waits for the study's lock: a process lets ASSIGNING_AT_ONCE of its
+    pool's threads do it, the rest wait on the event loop holding no thread, and one that has
+    not had its turn within the write wait gets a 503 with Retry-After."""
+    import asyncio
+    import threading
+    import time
+
+    import httpx
+    from app.routes import game as game_routes
+    from app.services import game_api
+    inside, most, lock = [0], [0], threading.Lock()
+
+    def slow_assignment(*a, **k):
+        with lock:
+            inside[0] += 1
+            most[0] = max(most[0], inside[0])
+        time.sleep(1.5)                   # (longer than the write wait)
+        with lock:
+            inside[0] -= 1
+        return {"state": "playing", "phase": "scored", "practice_played": 1, "scored_total": 2, "scored_done": 0,
+                "current": None}
+    monkeypatch.setattr(game_api, "begin_scored", slow_assignment)
+    f = tmp_path / "study.toml"
+    f.write_text(study_toml(dataset.path))
+    app = create_app(Settings(database_url=db_url(tmp_path), studies=[f], write_wait_s=0.5))
+
+    async def launch(n: int) -> list[httpx.Response]:
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://testserver",
+                                     timeout=30) as c:
+            return await asyncio.gather(*(c.post("/api/s/t/scored") for _ in range(n)))
+    replies = asyncio.run(launch(5))      # two assign; three wait 0.5 s for a turn, in vain
+    assert most[0] == game_routes.ASSIGNING_AT_ONCE
+    codes = sorted(r.status_code for r in replies)
+    assert codes == [200, 200, 503, 503, 503], codes
+    busy = next(r for r in replies if r.status_code == 503)
+    assert busy.json()["error"] == "busy" and busy.headers["retry-after"]
+    assert all(r.json()["phase"] == "scored" for r in replies if r.status_code == 200)
+    app.state.sessions.dispose()
