@@ -109,10 +109,9 @@ POINTS: tuple[Point, ...] = (
     Point("agent", "position_index",
           UNSTATED, "not stated; the preset keeps the cell's row and column",
           "pixel_over_patch", "index trunc(52 * cell / 48): equal to the cell for cells -4..11 (WEIGHTS.md section 3)",
-          "validation, the 12,000-step schedule, one seed, dense games: 77.3 % (`airloc-pos-pixel`, not committed) "
-          "against 76.3 % (`airloc-12k.pt`, the same seed), +1.0 points (95% CI -1.5 to +5.4); on 5 x 5 it "
-          "changes only cells 5 or more off the area, so the difference is the run's own noise (two seeds of the "
-          "reference differ by up to 2.3) (docs/results/deviations-val.md)"),
+          "validation, the 12,000-step schedule, 5 seeds, dense games: 75.3 ± 2.2 % (`airloc-pos-pixel`, not "
+          "committed) against 75.7 ± 0.9 % (`airloc-12k`), -0.4 points (95% CI -1.6 to +0.8; seed 0 alone +1.0); "
+          "on 5 x 5 it changes only cells 5 or more off the area: no difference (docs/results/deviations-val.md)"),
     Point("agent", "position_table",
           UNSTATED, "not stated; the preset computes the code for any position",
           29, "codes looked up in a 29-row table, negative indices counted from its end (row -1 is table row 28; "
@@ -150,11 +149,11 @@ POINTS: tuple[Point, ...] = (
     Point("agent", "norm_cap",
           UNSTATED, "not stated; the preset keeps one group per distance",
           6, "normalize_grid: one group for each distance 1..5 and one for every distance above 5",
-          "validation, the 12,000-step schedule, one seed, dense games, with the distance-left grouping it "
-          "applies to: 74.1 % capped (`--norm-group current --norm-cap 6`, `airloc-norm-cap`, not committed) "
-          "against 74.6 % uncapped (`airloc-norm-current.pt`, the same seed), -0.5 points (95% CI -3.5 to +1.9): "
-          "no difference (it changes only moves 6 or more cells from the goal, off the area) "
-          "(docs/results/deviations-val.md)"),
+          "validation, the 12,000-step schedule, 5 seeds, dense games, with the distance-left grouping it "
+          "applies to: 74.7 ± 1.6 % capped (`--norm-group current --norm-cap 6`, `airloc-norm-cap`, not "
+          "committed) against 73.5 ± 1.0 % uncapped (`airloc-norm-current`), +1.1 points (95% CI -0.3 to +2.4; "
+          "seed 0 alone -0.5): no clear difference (it changes only moves 6 or more cells from the goal, off the "
+          "area) (docs/results/deviations-val.md)"),
     Point("agent", "difficulty",
           "pairs", "training games drawn uniformly over (start, goal) pairs",
           "pairs", "utils/training_utils.py and utils/utils.py, get_random_crops: start uniform over the 25 cells, "
