@@ -14,7 +14,9 @@ The scored assignment is the one handler that waits for others: on PostgreSQL ev
 of a study takes the study's row lock, one at a time across all workers. At a launch hundreds
 arrive within seconds, and each waiting one held a thread of the pool (and its connection)
 until the moves queued behind them. At most ASSIGNING_AT_ONCE of a process's threads assign;
-the others wait on the event loop, holding nothing, for at most the write wait, then 503.
+the others wait on the event loop, holding nothing, for at most the write wait, then 503. (Not on
+SQLite: there every write, an assignment as a move, waits for the process's write lock, with its
+own bounded wait; a second queue in front of it made a burst of assignments wait twice.)
 """
 
 from __future__ import annotations
@@ -76,13 +78,17 @@ def assigning() -> anyio.Semaphore:
 
 @router.post("/s/{study_id}/scored", response_model=SessionOut, **LEAN)
 async def begin_scored(s: StudyDep, request: Request, app: AppState, t: Now):
+    def assign() -> Response:
+        return lean(SessionOut, api.begin_scored(app.db, s, request.cookies, t))
+    if app.db.is_sqlite:        # no row lock: SQLite's writes queue for the process's write lock,
+        return await run_in_threadpool(assign)        # each bounded there (40 threads, not 8)
     turn = assigning()
     with anyio.move_on_after(app.db.write_wait_s) as waited:      # (only the wait for a turn)
         await turn.acquire()
     if waited.cancelled_caught:
         raise Busy(f"{ASSIGNING_AT_ONCE} assignments at once in this process for {app.db.write_wait_s:.0f} s")
     try:
-        return await run_in_threadpool(lambda: lean(SessionOut, api.begin_scored(app.db, s, request.cookies, t)))
+        return await run_in_threadpool(assign)
     finally:
         turn.release()
 

@@ -486,6 +486,7 @@ def test_a_participant_changed_since_the_memo_leaves_the_single_statement_unwrit
     app.state.sessions.dispose()
 
 
+@pytest.mark.skipif(not ON_POSTGRES, reason="the bound is for PostgreSQL's study row lock (AIRLOC_TEST_DATABASE=postgresql)")
 def test_at_most_two_assignments_of_a_process_hold_threads(tmp_path, dataset, monkeypatch):
     """The scored assignment waits for the study's lock: a process lets ASSIGNING_AT_ONCE of its
     pool's threads do it, the rest wait on the event loop holding no thread, and one that has
