@@ -172,7 +172,12 @@ class CachedEmbedder:
 
 class LiveEmbedder:
     """Embeddings computed on the fly (fine-tuning): the goal's stage 1 once per game, the
-    current patch's stage 1 and the fusion at every move."""
+    current patch's stage 1 and the fusion at every move, for the games still on only.
+
+    A finished game's row is never read again (its move is masked out of the loss and the env
+    ignores it), so its embedding is left at zero instead of computed: most of a batch has
+    finished by the later moves, and the embedder's forward and backward are what a fine-tuning
+    step costs. The live rows go through `embed_current`'s `pairs` path (channels_last)."""
 
     def __init__(self, policy: AirLocPolicy, with_masks: bool):
         self.policy, self.with_masks = policy, with_masks
@@ -186,4 +191,12 @@ class LiveEmbedder:
 
     def __call__(self, env: BatchedEnv):
         cm, _ = self._masks(env)
-        return self.policy.embed_current(env.patches(), self.goal, cm)
+        live = (~env.done).nonzero()[:, 0]
+        cur = env.patches()[live]
+        e, l = self.policy.embed_current(cur, self.goal, None if cm is None else cm[live],
+                                         pairs=(torch.arange(len(live), device=live.device), live))
+        if len(live) == len(env.done):
+            return e, l
+        B = len(env.done)
+        return (e.new_zeros(B, e.shape[1]).index_copy(0, live, e),
+                l.new_zeros(B, l.shape[1]).index_copy(0, live, l))

@@ -174,6 +174,32 @@ def test_cached_embeddings_equal_live_embeddings(smooth_dataset, seg, symmetric)
             assert torch.allclose(el, e_ref, atol=1e-5) and torch.allclose(ll, l_ref, atol=1e-5)
 
 
+@pytest.mark.parametrize("symmetric", [False, True])
+def test_live_embeddings_skip_finished_games(smooth_dataset, symmetric):
+    """Fine-tuning embeds only the games still on: their rows equal the reference embedding,
+    a finished game's row is zero, and the gradient reaches the embedder through the live rows."""
+    torch.manual_seed(0)
+    data = load_split(smooth_dataset, "train")
+    g = data.grid
+    pol = AirLocPolicy(AgentConfig(symmetric_logits=symmetric, freeze_embedder=False))
+    env = BatchedEnv(patch_bank(data.areas[:2], g, pol.cfg.off_area_fill), g, 10, "simple")
+    gen = torch.Generator().manual_seed(3)
+    env.reset(*reinforce.GameSampler(g, 2, "pairs").sample(40, gen))
+    live = LiveEmbedder(pol, False)
+    live.reset(env)
+    env.step(torch.randint(8, (40,), generator=gen))
+    env.done[::3] = True                                 # a third of the games over, whatever happened
+    assert 0 < int(env.done.sum()) < 40
+    e, l = live(env)
+    with torch.no_grad():
+        e_ref, l_ref = pol.embed(env.patches(), env.goal_patches())
+    on = ~env.done
+    assert torch.allclose(e[on], e_ref[on], atol=1e-5) and torch.allclose(l[on], l_ref[on], atol=1e-5)
+    assert not e[env.done].any() and not l[env.done].any()
+    (e.sum() + l.sum()).backward()
+    assert pol.patch_emb.fc_int.weight.grad is not None and pol.patch_emb.fc_int.weight.grad.abs().sum() > 0
+
+
 def test_cache_file_is_reused_and_keyed(smooth_dataset, tmp_path):
     data = load_split(smooth_dataset, "val")
     pol = AirLocPolicy(AgentConfig())
