@@ -177,7 +177,8 @@ class LiveEmbedder:
     A finished game's row is never read again (its move is masked out of the loss and the env
     ignores it), so its embedding is left at zero instead of computed: most of a batch has
     finished by the later moves, and the embedder's forward and backward are what a fine-tuning
-    step costs. The live rows go through `embed_current`'s `pairs` path (channels_last)."""
+    step costs. Patches go in as channels_last (the convolutions of both stages faster on a CPU, as
+    in the embedding cache) and the live rows through `embed_current`'s `pairs` path."""
 
     def __init__(self, policy: AirLocPolicy, with_masks: bool):
         self.policy, self.with_masks = policy, with_masks
@@ -187,12 +188,12 @@ class LiveEmbedder:
 
     def reset(self, env: BatchedEnv) -> None:
         _, gm = self._masks(env)
-        self.goal = self.policy.embed_goal(env.goal_patches(), gm)
+        self.goal = self.policy.embed_goal(env.goal_patches().contiguous(memory_format=torch.channels_last), gm)
 
     def __call__(self, env: BatchedEnv):
         cm, _ = self._masks(env)
         live = (~env.done).nonzero()[:, 0]
-        cur = env.patches()[live]
+        cur = env.patches()[live].contiguous(memory_format=torch.channels_last)
         e, l = self.policy.embed_current(cur, self.goal, None if cm is None else cm[live],
                                          pairs=(torch.arange(len(live), device=live.device), live))
         if len(live) == len(env.done):
