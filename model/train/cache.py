@@ -196,8 +196,8 @@ class LiveEmbedder:
         cur = env.patches()[live].contiguous(memory_format=torch.channels_last)
         e, l = self.policy.embed_current(cur, self.goal, None if cm is None else cm[live],
                                          pairs=(torch.arange(len(live), device=live.device), live))
-        if len(live) == len(env.done):
-            return e, l
         B = len(env.done)
+        if len(live) == B:
+            return e, l
         return (e.new_zeros(B, e.shape[1]).index_copy(0, live, e),
                 l.new_zeros(B, l.shape[1]).index_copy(0, live, l))
