@@ -63,7 +63,8 @@ def _eval(a: argparse.Namespace) -> int:
         raise ValueError("--pairs-per-difficulty belongs to --protocol dense")
     out = Path(a.out) if a.out else runs_dir() / "eval" / f"{ds.name}-{a.split}"
     opts = EvalOptions(split=a.split, max_moves=tuple(a.T), stochastic=a.stochastic,
-                       seeds=5 if a.seeds is None else a.seeds, overwrite=a.overwrite, progress=not a.quiet)
+                       seeds=5 if a.seeds is None else a.seeds, overwrite=a.overwrite, progress=not a.quiet,
+                       jobs=a.jobs)
     report = evaluate(ds, a.agents, out, opts)
     if a.json:
         print(json.dumps(report, indent=1))
@@ -95,8 +96,7 @@ def _eval_dense(a: argparse.Namespace, ds) -> int:
     opts = DenseOptions(split=a.split, max_moves=tuple(a.T), per_difficulty=k, pair_seed=a.pair_seed,
                         stochastic=a.stochastic, seeds=1 if a.seeds is None else a.seeds, resamples=a.resamples,
                         bootstrap_seed=a.bootstrap_seed, reference=a.reference, groups=_groups(a.group),
-                        overwrite=a.overwrite,
-                        progress=not a.quiet)
+                        overwrite=a.overwrite, progress=not a.quiet, jobs=a.jobs)
     t0 = time.perf_counter()
     report = evaluate_dense(ds, a.agents, out, opts)
     if a.json:
@@ -248,6 +248,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", help="output folder (default runs/eval/<dataset>-<split>)")
     p.add_argument("--overwrite", action="store_true", help="redo runs already in --out")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: timings are per core)")
+    p.add_argument("--jobs", type=int, default=1, metavar="N",
+                   help="runs (agent x T x mode) played at once, each in a process of its own with --threads "
+                        "threads (default 1). The games and results are the same; the timings per action are "
+                        "those of N runs sharing the machine")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="cpu",
                    help="where the AiRLoc agents play: cpu (default; the published numbers), cuda, or auto (cuda "
                         "when there is one). The Local and Global baselines play on the CPU")

@@ -48,7 +48,8 @@ from model.agents.registry import AgentSpec, build_all, identity
 from model.data.dataset import PreparedDataset
 from model.env import symmetry
 from model.env.grid import Cell, Grid
-from model.eval.evaluate import ARGMAX, EvalFolder, EvalOptions, evaluate, game_rng, modes_for
+from model.eval.evaluate import ARGMAX, EvalFolder, EvalOptions, evaluate, game_rng, modes_for, parallel_run
+from model.eval.parallel import play_runs
 from model.eval.metrics import step_ratio, summarize
 from model.eval.paired import ClusterBootstrap, mcnemar
 from model.io import atomic_write_text
@@ -184,16 +185,17 @@ class DenseOptions:
     groups: tuple[tuple[str, tuple[str, ...]], ...] = ()   # (name, member agents): e.g. one agent's training seeds
     overwrite: bool = False
     progress: bool = True
+    jobs: int = 1                       # runs played at once (model/eval/parallel.py)
 
     def __post_init__(self):
         if self.per_difficulty is not None and self.per_difficulty < 1:
             raise ValueError(f"--pairs-per-difficulty must be at least 1, got {self.per_difficulty}")
-        EvalOptions(self.split, self.max_moves, self.stochastic, self.seeds)   # the same checks
+        EvalOptions(self.split, self.max_moves, self.stochastic, self.seeds, jobs=self.jobs)   # the same checks
 
     @property
     def eval_options(self) -> EvalOptions:
         return EvalOptions(split=self.split, max_moves=self.max_moves, stochastic=self.stochastic, seeds=self.seeds,
-                           overwrite=self.overwrite, progress=self.progress)
+                           overwrite=self.overwrite, progress=self.progress, jobs=self.jobs)
 
     @property
     def protocol(self) -> dict:
@@ -255,12 +257,19 @@ def evaluate_dense(dataset: PreparedDataset | str | Path, specs: list[str | Agen
     for spec, agent in agents:
         folder.claim(agent.name, identity(spec), opts.overwrite)
     eo = opts.eval_options
-    plan = [(agent, T, mode) for _, agent in agents for T in opts.max_moves for mode in modes_for(agent, eo)]
-    todo = [p for p in plan if opts.overwrite or not folder.done(p[0].name, p[1], p[2])]
+    plan = [(spec, agent, T, mode) for spec, agent in agents for T in opts.max_moves for mode in modes_for(agent, eo)]
+    todo = [p for p in plan if opts.overwrite or not folder.done(p[1].name, p[2], p[3])]
     if opts.progress:
         tqdm.write(f"dense protocol: {len(games[opts.max_moves[0]])} games per run; "
                    f"{len(plan) - len(todo)} of {len(plan)} runs already in {folder.root}")
-    for agent, T, mode in tqdm(todo, desc="dense runs", disable=not opts.progress, unit="run"):
+    if opts.jobs > 1 and len(todo) > 1:
+        runs = [parallel_run(ds, spec, T, mode, folder.root, opts.split, (opts.per_difficulty, opts.pair_seed))
+                for spec, _, T, mode in todo]
+        for _ in tqdm(play_runs(runs, opts.jobs), total=len(runs), desc="dense runs", disable=not opts.progress,
+                      unit="run"):
+            pass
+        return write_dense_report(out, ds, names, opts)
+    for _, agent, T, mode in tqdm(todo, desc="dense runs", disable=not opts.progress, unit="run"):
         t0 = time.perf_counter()
         trajs = play_dense(agent, ds, games[T], mode, opts.progress, f"{agent.name} T={T} {mode}")
         folder.write_unit(agent.name, T, mode, agent, trajs, wall_s=time.perf_counter() - t0)

@@ -28,6 +28,7 @@ from model.agents.play import context_for, play
 from model.agents.registry import AgentSpec, build_all, identity
 from model.data.dataset import PreparedDataset
 from model.eval.metrics import Summary, success_spread, summarize
+from model.eval.parallel import Run, play_runs
 from model.io import atomic_write_text
 from model.records import Trajectory, load_trajectories, save_trajectories
 
@@ -42,12 +43,15 @@ class EvalOptions:
     seeds: int = 5                  # seeds per stochastic agent (Privileged Random is always stochastic)
     overwrite: bool = False         # redo units of an agent whose checkpoint changed
     progress: bool = True
+    jobs: int = 1                   # runs played at once, each in a process of its own (model/eval/parallel.py)
 
     def __post_init__(self):
         if not self.max_moves or any(t < 1 for t in self.max_moves):
             raise ValueError(f"T must be at least 1, got {list(self.max_moves)}")
         if self.seeds < 1:
             raise ValueError(f"--seeds must be at least 1, got {self.seeds}")
+        if self.jobs < 1:
+            raise ValueError(f"--jobs must be at least 1, got {self.jobs}")
 
 
 def modes_for(agent: Agent, opts: EvalOptions) -> list[str]:
@@ -196,8 +200,23 @@ def evaluate(dataset: PreparedDataset | str | Path, specs: list[str | AgentSpec]
     todo = [p for p in plan if opts.overwrite or not folder.done(p[1].name, p[2], p[3])]
     if opts.progress and len(todo) < len(plan):
         tqdm.write(f"{len(plan) - len(todo)} of {len(plan)} runs already in {out}; skipping them")
+    if opts.jobs > 1 and len(todo) > 1:
+        runs = [parallel_run(ds, spec, T, mode, folder.root, opts.split) for spec, _, T, mode in todo]
+        for _ in tqdm(play_runs(runs, opts.jobs), total=len(runs), desc="runs", disable=not opts.progress, unit="run"):
+            write_report(folder)
+        return write_report(folder)
     for spec, agent, T, mode in tqdm(todo, desc="runs", disable=not opts.progress, unit="run"):
         trajs = play_unit(agent, ds, games[T], mode, opts.progress, f"{agent.name} T={T} {mode}")
         folder.write_unit(agent.name, T, mode, agent, trajs)
         write_report(folder)   # keep the report current, so an interruption loses nothing
     return write_report(folder)
+
+
+def parallel_run(ds: PreparedDataset, spec: AgentSpec, T: int, mode: str, folder: Path, split: str,
+                 dense: tuple | None = None) -> Run:
+    """A run for `play_runs`, with this process's torch threads and agent device."""
+    import torch
+
+    from model.agents.registry import default_device
+
+    return Run(str(ds.path), spec, T, mode, str(folder), split, dense, torch.get_num_threads(), default_device()[0])

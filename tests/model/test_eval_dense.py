@@ -177,3 +177,43 @@ def test_dense_eval_writes_the_paired_tables_and_resumes(small_dataset, ckpts, t
     # another K is another evaluation: refused in the same folder
     assert main(args[:5] + ["2"] + args[6:]) == 2
     assert "pairs_per_difficulty" in capsys.readouterr().err
+
+
+def _games(folder):
+    """Every run's games as played (moves, cells, probabilities, outcome), without the timings."""
+    out = {}
+    for f in sorted((folder / "trajectories").rglob("*.jsonl")):
+        rows = [json.loads(line) for line in f.read_text().splitlines()]
+        out[str(f.relative_to(folder))] = [(r["game"]["key"], r["outcome"],
+                                            [(s["action"], s["to_cell"], s.get("probs")) for s in r["steps"]])
+                                           for r in rows]
+    return out
+
+
+def test_jobs_play_the_same_games_as_one_process(small_dataset, ckpts, tmp_path, monkeypatch):
+    """`--jobs 2`: the runs in two spawned processes, the games and the report those of one process."""
+    from model.eval import evaluate as ev
+
+    emb, ag = ckpts
+    base = ["eval", str(small_dataset.path), "--protocol", "dense", "--pairs-per-difficulty", "1", "--quiet",
+            "--resamples", "200", "--agents", "privileged-random", f"privileged-local:{emb}", f"airloc:{ag}"]
+    assert main(base + ["--out", str(tmp_path / "one")]) == 0
+
+    def not_here(*a, **k):
+        raise AssertionError("a run was played in the parent process")
+    with monkeypatch.context() as mp:      # the workers are spawned: this process must play nothing
+        mp.setattr(dn, "play_dense", not_here)
+        mp.setattr(ev, "play_unit", not_here)
+        assert main(base + ["--out", str(tmp_path / "two"), "--jobs", "2"]) == 0
+    for part in ("dense", "fixed"):
+        one, two = _games(tmp_path / "one" / part), _games(tmp_path / "two" / part)
+        assert one and one == two
+    rep1, rep2 = (json.loads((tmp_path / d / "dense.json").read_text()) for d in ("one", "two"))
+    assert rep1["pairs"] == rep2["pairs"]
+    assert [r["dense"]["success_pct"] for r in rep1["results"]] == [r["dense"]["success_pct"] for r in rep2["results"]]
+    # the fixed lists alone, too
+    fixed = ["eval", str(small_dataset.path), "--quiet", "--agents", f"privileged-local:{emb}", f"airloc:{ag}"]
+    assert main(fixed + ["--out", str(tmp_path / "f1")]) == 0
+    assert main(fixed + ["--out", str(tmp_path / "f2"), "--jobs", "2"]) == 0
+    assert _games(tmp_path / "f1") == _games(tmp_path / "f2") != {}
+    assert main(fixed + ["--out", str(tmp_path / "f3"), "--jobs", "0"]) == 2
