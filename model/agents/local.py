@@ -19,7 +19,7 @@ from model.agents.base import Agent, Observation
 from model.rules import N_ACTIONS
 from model.nets.embedder import EmbedderConfig, PairEmbedder
 from model.nets.policy import AgentConfig
-from model.nets.views import mean_over_views, stack_views, view_index
+from model.nets.views import view_index, view_mean_logits
 
 _DEFAULTS = AgentConfig()   # the product's normalisation and fill, unless the checkpoint says otherwise
 
@@ -89,8 +89,7 @@ class LocalAgent(Agent):
         if self.views is None:
             _, logits = self.embedder(cur, goal)
         else:
-            _, logits = self.embedder(stack_views(cur), stack_views(goal))
-            logits = mean_over_views(logits, self.views)
+            logits = view_mean_logits(self.embedder, cur, goal, self.views)
         return logits[0, :N_ACTIONS]   # the directions (an embedder's 9th class, "not a neighbour", is no move)
 
     def probs(self, obs: Observation) -> np.ndarray:

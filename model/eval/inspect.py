@@ -274,7 +274,7 @@ def embedder_accuracy(path, dataset: PreparedDataset, splits: list[str], views: 
     import torch
 
     from model.nets.embedder import load_pair_network
-    from model.nets.views import mean_over_views, stack_views, view_index
+    from model.nets.views import view_index, view_mean_logits
     from model.train.data import grid_pairs, load_split
     from model.train.embedder import neighbour_offsets
 
@@ -295,7 +295,6 @@ def embedder_accuracy(path, dataset: PreparedDataset, splits: list[str], views: 
                     s = slice(i, i + batch)
                     c = cfg.prepare(cur[s], cm[s] if cm is not None else None)
                     g = cfg.prepare(goal[s], gm[s] if gm is not None else None)
-                    _, logits = net(stack_views(c, v), stack_views(g, v))
-                    right += int((mean_over_views(logits, index)[:, :8].argmax(1) == label[s]).sum())
+                    right += int((view_mean_logits(net, c, g, index)[:, :8].argmax(1) == label[s]).sum())
             out.append(EmbedderAccuracy(split, v, len(label), right / len(label)))
     return out

@@ -51,3 +51,10 @@ def mean_over_views(logits: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 def first_view(x: torch.Tensor) -> torch.Tensor:
     """The identity view's rows of a view-major [8B, ...] tensor."""
     return x[: len(x) // N_VIEWS]
+
+
+def view_mean_logits(net, cur: torch.Tensor, goal: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """A pair network's logits for (cur, goal) pairs (inputs prepared, [B, C, P, P]) averaged over
+    the len(index) views of `view_index`: [B, n_out]."""
+    _, logits = net(stack_views(cur, len(index)), stack_views(goal, len(index)))
+    return mean_over_views(logits, index)

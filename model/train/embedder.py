@@ -23,6 +23,7 @@ from model.data.dataset import PreparedDataset
 from model.device import resolve as resolve_device
 from model.rules import ACTIONS
 from model.nets.embedder import EmbedderConfig, EmbedderModelConfig, PairEmbedder, load_pair_network, relative_offsets
+from model.nets.views import view_index, view_mean_logits
 from model.paths import resolve_dataset
 from model.train.data import PairSampler, SplitData, channel_stats, grid_pairs, load_split
 from model.train.runs import Bookkeeper, Run, command_line, run_folder, step_lr
@@ -50,6 +51,14 @@ class EmbedderArgs:
     """fraction of training pairs whose goal is 2+ grid strides away (any such offset inside the
     grid, uniformly), labelled with a 9th class "not a neighbour" (0: the 8-way embedder). Validation
     then selects on the balanced accuracy over the 9 classes"""
+    distill: str = ""
+    """an 8-way embedder checkpoint (the teacher): start from its weights and learn, beside the
+    labels, its logits averaged over the 8 symmetric views of each pair (model/nets/views.py), so
+    that one view of the pair gives what eight gave the teacher"""
+    distill_weight: float = 0.5
+    """with --distill: the weight of the teacher's term in the loss, (1 - w) CE(labels) + w KL"""
+    distill_temp: float = 1.0
+    """with --distill: the softmax temperature of both sides of the KL term (scaled by its square)"""
     val_every: int = 250
     """validate every N steps"""
     save_every: int = 500
@@ -134,13 +143,16 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
                           validate: Callable[[PairEmbedder, EmbedderModelConfig, SplitData], dict],
                           resume: bool = False, overwrite: bool = False, progress: bool = True,
                           init_from: str = "", jumps: str = "inside", meta_extra: dict | None = None,
-                          classes: torch.Tensor | None = None) -> Path:
+                          classes: torch.Tensor | None = None, teacher: Callable | None = None) -> Path:
     """The shared loop. Returns the path of the best checkpoint (by validation `val_acc`).
     `classes`: the class of each offset (several offsets may share one: the 9-class embedder's
     "not a neighbour"); None: one class per offset;
-    `init_from`: start from another pair network's weights (all but the output layer);
+    `init_from`: start from another pair network's weights (all but the output layer; with a
+    `teacher`, the teacher's checkpoint, the output layer too);
     `jumps`: the Global agent's jump set, recorded in the config (kind "global" only);
-    `meta_extra`: more entries for the checkpoints' meta (the preset).
+    `meta_extra`: more entries for the checkpoints' meta (the preset);
+    `teacher`: (current, goal) network inputs -> the soft-target logits of knowledge distillation
+    (`args.distill_weight`, `args.distill_temp`), called without gradients.
     `validate` gets the network on its device and the validation split on the CPU."""
     torch.set_num_threads(args.threads)
     dev = resolve_device(args.device)
@@ -169,7 +181,8 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
         if ocfg.net.in_channels != cfg.net.in_channels or ocfg.seg != cfg.seg:
             raise ValueError(f"{init_from} takes {ocfg.net.in_channels} input channels (seg {ocfg.seg!r}), "
                              f"this run {cfg.net.in_channels} (seg {cfg.seg!r})")
-        net.load_state_dict({k: v for k, v in other.state_dict().items() if not k.startswith("fc_out.")}, strict=False)
+        net.load_state_dict({k: v for k, v in other.state_dict().items()
+                             if teacher is not None or not k.startswith("fc_out.")}, strict=False)
     net.to(dev)   # initialised on the CPU: the same initial weights on every device
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     gen = torch.Generator().manual_seed(args.seed)
@@ -189,9 +202,17 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
             cur, goal, label, cm, gm = sampler.sample(args.batch, gen)   # on the CPU, from the one generator
             label = label.to(dev)
             cl = torch.channels_last   # 2x faster convolutions on a CPU
-            _, logits = net(cfg.prepare(cur, cm).contiguous(memory_format=cl).to(dev),
-                            cfg.prepare(goal, gm).contiguous(memory_format=cl).to(dev))
+            x_cur = cfg.prepare(cur, cm).contiguous(memory_format=cl).to(dev)
+            x_goal = cfg.prepare(goal, gm).contiguous(memory_format=cl).to(dev)
+            _, logits = net(x_cur, x_goal)
             loss = F.cross_entropy(logits, label)
+            if teacher is not None:
+                w, temp = args.distill_weight, args.distill_temp
+                with torch.no_grad():
+                    target = teacher(x_cur, x_goal)
+                kl = F.kl_div(F.log_softmax(logits / temp, 1), F.log_softmax(target / temp, 1), log_target=True,
+                              reduction="batchmean")
+                loss = (1 - w) * loss + w * temp * temp * kl
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -219,6 +240,14 @@ def train(args: EmbedderArgs, resume: bool = False, overwrite: bool = False, pro
         weights = torch.tensor([(1 - args.far) / len(offsets)] * len(offsets) + [args.far / len(far)] * len(far))
         classes = torch.tensor(list(range(len(offsets))) + [len(offsets)] * len(far))
         offsets = offsets + far
+    teacher = None
+    if args.distill:
+        if args.far:
+            raise ValueError("--distill trains an 8-way embedder; it does not go with --far")
+        if not 0.0 <= args.distill_weight <= 1.0 or args.distill_temp <= 0:
+            raise ValueError(f"--distill-weight is in [0, 1] and --distill-temp above 0, not "
+                             f"{args.distill_weight} and {args.distill_temp}")
+        teacher = view_mean_teacher(args.distill, args.seg, args.device)
     cache: dict = {}
 
     def validate(net, cfg, val):
@@ -228,4 +257,18 @@ def train(args: EmbedderArgs, resume: bool = False, overwrite: bool = False, pro
         return (accuracy_on if classes is None else far_accuracy_on)(net, cfg, cache["pairs"])
 
     return train_pair_classifier(args, "embedder", offsets, weights, validate, resume, overwrite, progress,
-                                 classes=classes)
+                                 classes=classes, init_from=args.distill, teacher=teacher)
+
+
+def view_mean_teacher(path: str, seg: str, device: str) -> Callable:
+    """The --distill teacher: an 8-way embedder whose logits, averaged over the pair's 8 symmetric
+    views, are the soft target (the student is fed the teacher's normalisation: it starts from it)."""
+    net, cfg, _ = load_pair_network(path, "embedder")
+    if not cfg.net.directions or cfg.net.far:
+        raise ValueError(f"--distill {path}: an 8-way embedder is needed, this one has {cfg.net.n_out} outputs")
+    if cfg.seg != seg:
+        raise ValueError(f"--distill {path}: trained with seg {cfg.seg!r}, this run has seg {seg!r}")
+    net.to(resolve_device(device))
+    index = view_index(cfg.net.n_out)
+
+    return lambda x_cur, x_goal: view_mean_logits(net, x_cur, x_goal, index)

@@ -265,6 +265,40 @@ def test_embedder_training_learns(smooth_dataset, trained_embedder):
     assert cfg.norm_mean == channel_stats(load_split(smooth_dataset, "train").areas)[0]
 
 
+def test_distillation_teaches_one_view_what_eight_gave_the_teacher(smooth_dataset, trained_embedder, tmp_path):
+    """--distill: the student starts as the teacher (its iteration-0 validation is the teacher's)
+    and, trained on the teacher's 8-view mean logits alone (weight 1), its single view moves
+    toward them on validation pairs it never trained on."""
+    import torch.nn.functional as F
+
+    from model.nets.views import view_index, view_mean_logits
+    from model.train.data import grid_pairs
+
+    teacher_path, teacher_run = trained_embedder
+    teacher, tcfg, _ = load_pair_network(teacher_path, "embedder")
+    cur, goal, _, _, _ = grid_pairs(load_split(smooth_dataset, "val"), emb_train.neighbour_offsets())
+    x_cur, x_goal = tcfg.prepare(cur), tcfg.prepare(goal)
+    with torch.no_grad():
+        target = F.log_softmax(view_mean_logits(teacher, x_cur, x_goal, view_index(8)), 1)
+
+    def gap(net):   # KL(teacher's 8 views || one view of net) on the validation pairs
+        with torch.no_grad():
+            return float(F.kl_div(F.log_softmax(net(x_cur, x_goal)[1], 1), target, log_target=True,
+                                  reduction="batchmean"))
+
+    path, _ = _embedder(smooth_dataset, tmp_path, iters=60, distill=str(teacher_path), distill_weight=1.0)
+    student, scfg, meta = load_pair_network(path, "embedder")
+    log = [json.loads(x) for x in (tmp_path / "emb" / "log.jsonl").read_text().splitlines()]
+    teacher_best = max(json.loads(x)["val_acc"] for x in (teacher_run / "log.jsonl").read_text().splitlines())
+    assert log[0]["iter"] == 0 and log[0]["val_acc"] == pytest.approx(teacher_best)   # it starts as the teacher
+    assert scfg.norm_mean == tcfg.norm_mean and meta["train_args"]["distill"] == str(teacher_path)
+    assert gap(student) < 0.8 * gap(teacher), (gap(student), gap(teacher))
+    with pytest.raises(ValueError, match="--far"):
+        _embedder(smooth_dataset, tmp_path, iters=1, distill=str(teacher_path), far=0.3)
+    with pytest.raises(ValueError, match="--distill-weight"):
+        _embedder(smooth_dataset, tmp_path, iters=1, distill=str(teacher_path), distill_weight=1.5)
+
+
 def test_the_far_class_is_learnt_and_the_agent_and_local_read_the_directions(smooth_dataset, tmp_path):
     """--far: a 9th class "not a neighbour" for pairs 2+ strides apart. It keeps its label under
     flips, a short run learns it, and the agent (core reads 9 logits, residual adds 8) and the
