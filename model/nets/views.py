@@ -53,8 +53,13 @@ def first_view(x: torch.Tensor) -> torch.Tensor:
     return x[: len(x) // N_VIEWS]
 
 
-def view_mean_logits(net, cur: torch.Tensor, goal: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+def view_mean_logits(net, cur: torch.Tensor, goal: torch.Tensor, index: torch.Tensor,
+                     memory_format: torch.memory_format | None = None) -> torch.Tensor:
     """A pair network's logits for (cur, goal) pairs (inputs prepared, [B, C, P, P]) averaged over
-    the len(index) views of `view_index`: [B, n_out]."""
-    _, logits = net(stack_views(cur, len(index)), stack_views(goal, len(index)))
+    the len(index) views of `view_index`: [B, n_out]. `memory_format`: the stacked views' (e.g.
+    channels_last, the faster convolutions of a big batch on a CPU)."""
+    c, g = stack_views(cur, len(index)), stack_views(goal, len(index))
+    if memory_format is not None:
+        c, g = c.contiguous(memory_format=memory_format), g.contiguous(memory_format=memory_format)
+    _, logits = net(c, g)
     return mean_over_views(logits, index)

@@ -271,4 +271,4 @@ def view_mean_teacher(path: str, seg: str, device: str) -> Callable:
     net.to(resolve_device(device))
     index = view_index(cfg.net.n_out)
 
-    return lambda x_cur, x_goal: view_mean_logits(net, x_cur, x_goal, index)
+    return lambda x_cur, x_goal: view_mean_logits(net, x_cur, x_goal, index, torch.channels_last)
