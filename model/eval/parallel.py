@@ -40,8 +40,8 @@ class Run:
     device: str | None = None
 
 
-def play_run(run: Run) -> tuple[str, int, str, float]:
-    """Play `run` and write its unit (in a worker); returns (agent, T, mode, wall seconds)."""
+def play_run(run: Run) -> None:
+    """Play `run` and write its unit (in a worker)."""
     import torch
 
     from model.agents import registry
@@ -65,22 +65,21 @@ def play_run(run: Run) -> tuple[str, int, str, float]:
         trajs = play_dense(agent, ds, games, run.mode)
         wall = time.perf_counter() - t0
         DenseFolder(Path(run.folder)).write_unit(agent.name, run.T, run.mode, agent, trajs, wall_s=wall)
-    return agent.name, run.T, run.mode, time.perf_counter() - t0
 
 
-def play_runs(runs: list[Run], jobs: int) -> Iterator[tuple[str, int, str, float]]:
-    """Play `runs` in at most `jobs` processes; yields each run's result as it finishes. The first
-    failure (or Ctrl-C) cancels the runs not started and is raised once the running ones stop."""
-    if jobs < 1:
-        raise ValueError(f"--jobs must be at least 1, got {jobs}")
+def play_runs(runs: list[Run], jobs: int) -> Iterator[Run]:
+    """Play `runs` in at most `jobs` processes (checked >= 1 by EvalOptions); yields each run as it
+    finishes. The first failure (or Ctrl-C) cancels the runs not started and is raised once the
+    running ones stop."""
     with ProcessPoolExecutor(max_workers=min(jobs, len(runs)),
                              mp_context=multiprocessing.get_context("spawn")) as pool:
-        pending = {pool.submit(play_run, r) for r in runs}
+        pending = {pool.submit(play_run, r): r for r in runs}
         try:
             while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
                 for f in done:
-                    yield f.result()
+                    f.result()
+                    yield pending.pop(f)
         except BaseException:
             for f in pending:
                 f.cancel()

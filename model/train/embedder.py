@@ -143,12 +143,13 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
                           validate: Callable[[PairEmbedder, EmbedderModelConfig, SplitData], dict],
                           resume: bool = False, overwrite: bool = False, progress: bool = True,
                           init_from: str = "", jumps: str = "inside", meta_extra: dict | None = None,
-                          classes: torch.Tensor | None = None, teacher: Callable | None = None) -> Path:
+                          classes: torch.Tensor | None = None, teacher: Callable | None = None,
+                          init_head: bool = False) -> Path:
     """The shared loop. Returns the path of the best checkpoint (by validation `val_acc`).
     `classes`: the class of each offset (several offsets may share one: the 9-class embedder's
     "not a neighbour"); None: one class per offset;
-    `init_from`: start from another pair network's weights (all but the output layer; with a
-    `teacher`, the teacher's checkpoint, the output layer too);
+    `init_from`: start from another pair network's weights (all but the output layer, unless
+    `init_head`: a student starting as its teacher);
     `jumps`: the Global agent's jump set, recorded in the config (kind "global" only);
     `meta_extra`: more entries for the checkpoints' meta (the preset);
     `teacher`: (current, goal) network inputs -> the soft-target logits of knowledge distillation
@@ -182,7 +183,7 @@ def train_pair_classifier(args, kind: str, offsets: list[tuple[int, int]], weigh
             raise ValueError(f"{init_from} takes {ocfg.net.in_channels} input channels (seg {ocfg.seg!r}), "
                              f"this run {cfg.net.in_channels} (seg {cfg.seg!r})")
         net.load_state_dict({k: v for k, v in other.state_dict().items()
-                             if teacher is not None or not k.startswith("fc_out.")}, strict=False)
+                             if init_head or not k.startswith("fc_out.")}, strict=False)
     net.to(dev)   # initialised on the CPU: the same initial weights on every device
     opt = torch.optim.Adam(net.parameters(), lr=args.lr)
     gen = torch.Generator().manual_seed(args.seed)
@@ -257,7 +258,7 @@ def train(args: EmbedderArgs, resume: bool = False, overwrite: bool = False, pro
         return (accuracy_on if classes is None else far_accuracy_on)(net, cfg, cache["pairs"])
 
     return train_pair_classifier(args, "embedder", offsets, weights, validate, resume, overwrite, progress,
-                                 classes=classes, init_from=args.distill, teacher=teacher)
+                                 classes=classes, init_from=args.distill, teacher=teacher, init_head=bool(args.distill))
 
 
 def view_mean_teacher(path: str, seg: str, device: str) -> Callable:
