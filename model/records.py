@@ -8,7 +8,7 @@ defined here once, as properties; `model.eval.metrics` aggregates them over game
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from model.rules import ABANDONED, SUCCESS, TIMEOUT, Cell, chebyshev
@@ -119,10 +119,20 @@ class Trajectory:
         return round(sum(ms) / 1000, 6) if ms else None
 
     def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["game"]["key"] = self.game.key
-        d["game"]["difficulty"] = self.game.difficulty
-        return d
+        """The record as plain data (what `dataclasses.asdict` gives, plus the game's key and
+        difficulty), built field by field: asdict's generic deep copy was a seventh of a dense
+        evaluation's time. The probability lists are copied, so the dict shares nothing mutable."""
+        g = self.game
+        game = {name: getattr(g, name) for name in _GAME_FIELDS}
+        game["key"], game["difficulty"] = g.key, g.difficulty
+        steps = []
+        for s in self.steps:
+            d = {name: getattr(s, name) for name in _STEP_FIELDS}
+            if d["probs"] is not None:
+                d["probs"] = list(d["probs"])
+            steps.append(d)
+        return {name: game if name == "game" else steps if name == "steps" else getattr(self, name)
+                for name in _TRAJECTORY_FIELDS}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Trajectory":
@@ -134,6 +144,11 @@ class Trajectory:
                  for s in d["steps"]]
         return cls(actor=d["actor"], actor_kind=d["actor_kind"], game=GameSpec(**g), steps=steps,
                    outcome=d["outcome"], practice=d.get("practice", False), clock_s=d.get("clock_s"))
+
+
+_GAME_FIELDS = tuple(f.name for f in fields(GameSpec))
+_STEP_FIELDS = tuple(f.name for f in fields(Step))
+_TRAJECTORY_FIELDS = tuple(f.name for f in fields(Trajectory))
 
 
 def save_trajectories(path, trajectories: list[Trajectory]) -> None:
