@@ -34,6 +34,9 @@ from model.nets.policy import AgentConfig, AirLocPolicy
 from model.nets.position import encode
 
 
+_UNBUILT = object()   # AirLocAgent._frozen before its first move
+
+
 class AirLocAgent(Agent):
     def __init__(self, policy: AirLocPolicy, name: str = "airloc", meta: dict | None = None,
                  device: str | torch.device = "cpu"):
@@ -44,7 +47,7 @@ class AirLocAgent(Agent):
         self.off_area_fill = tuple(self.cfg.off_area_fill)
         self.needs_masks = self.cfg.seg == "gt"
         self._codes: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor | None]] = {}
-        self.frozen: FrozenStep | None = None
+        self._frozen: FrozenStep | None | object = _UNBUILT
         self.gate: float | None = None
         self.gated = 0                # moves the gate took (counted for the diagnostic)
         self.to(device)
@@ -62,10 +65,19 @@ class AirLocAgent(Agent):
         """Play on `device` ("auto", "cpu", "cuda"; model/device.py)."""
         self.device = resolve_device(device)
         self.policy.to(self.device)
-        self.frozen = FrozenStep.build(self.policy) if self.device.type == "cpu" else None
+        self._frozen = _UNBUILT          # traced again, for this device, at the next move
         self._codes.clear()
         self.state = self._pending = self._goal_s1 = None   # a game goes on where it started
         return self
+
+    @property
+    def frozen(self) -> "FrozenStep | None":
+        """The traced step on the CPU (None: the eager step), built at first use: tracing and its
+        bit-for-bit check cost ~0.17 s an agent, which an evaluation's parent process, building
+        every agent to name and claim it but playing none under --jobs, need not pay."""
+        if self._frozen is _UNBUILT:
+            self._frozen = FrozenStep.build(self.policy) if self.device.type == "cpu" else None
+        return self._frozen
 
     def reset(self, ctx: GameContext, rng: np.random.Generator) -> None:
         super().reset(ctx, rng)
