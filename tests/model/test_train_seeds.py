@@ -238,7 +238,10 @@ def test_ctrl_c_stops_every_seed_with_its_state_and_resume_finishes_them(ramp_da
     full = subprocess.run(cmd("full"), env=env, capture_output=True, text=True, timeout=600)
     assert full.returncode == 0, full.stdout + full.stderr
 
-    p = subprocess.Popen(cmd("cut"), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # SIGINT back to its default in the child: a suite started in the background (nohup, `&` in a
+    # script) hands SIG_IGN down, and a Python started with SIGINT ignored never sees Ctrl-C
+    p = subprocess.Popen(cmd("cut"), env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     t0 = time.time()
     while not all((tmp_path / f"cut-seed{k}" / "state.pt").exists() for k in (0, 1)):
         assert p.poll() is None and time.time() - t0 < 300, p.stdout.read() if p.poll() is not None else "slow"
