@@ -65,8 +65,9 @@ POINTS: tuple[Point, ...] = (
           "(docs/results/ablations-val.md): a small loss, at ~8x the training time (no embedding cache); with the "
           "embedder at the agent's lr 1e-3 one seed scored 0.44-0.55 over 4 flips at steps "
           "1,000-3,250 against the frozen seeds' 0.66-0.75 (stopped). Trained from scratch with the agent "
-          "(`airloc-embedder-scratch.pt`, `-seed2.pt`, `-seed3.pt`): 46.3 ± 3.2 % dense over 3 seeds, -29.4 points "
-          "(95% CI -33.4 to -23.3). The one earlier fine-tuned checkpoint, "
+          "(`airloc-embedder-scratch.pt`, `-seed1.pt` to `-seed4.pt`): 36.9 ± 18.3 % dense over 5 seeds, -38.8 "
+          "points (95% CI -43.2 to -32.5); seed 1 collapsed to one move at step 250 (4.8 %), the other four "
+          "40.7-49.3 %. The one earlier fine-tuned checkpoint, "
           "`airloc-fine-tuned.pt`, is another setting: 600 steps at lr 1e-4 after the frozen seed-0 run took "
           "validation from 78.1 to 72.4 % (4 flips) (docs/training.md)"),
     Point("agent", "reward",
