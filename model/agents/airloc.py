@@ -72,15 +72,17 @@ class AirLocAgent(Agent):
 
     @property
     def frozen(self) -> "FrozenStep | None":
-        """The traced step on the CPU (None: the eager step), built at first use: tracing and its
-        bit-for-bit check cost ~0.17 s an agent, which an evaluation's parent process, building
-        every agent to name and claim it but playing none under --jobs, need not pay."""
+        """The traced step on the CPU (None: the eager step), built at first use (a game's reset,
+        before any move is timed): tracing and its bit-for-bit check cost ~0.17 s an agent, which an
+        evaluation's parent process, building every agent to name and claim it but playing none
+        under --jobs, need not pay."""
         if self._frozen is _UNBUILT:
             self._frozen = FrozenStep.build(self.policy) if self.device.type == "cpu" else None
         return self._frozen
 
     def reset(self, ctx: GameContext, rng: np.random.Generator) -> None:
         super().reset(ctx, rng)
+        _ = self.frozen       # traced here, untimed, rather than inside the first timed move
         self.state = None
         self._pending = None
         self._goal_s1 = None   # the goal's features, computed at the game's first move
